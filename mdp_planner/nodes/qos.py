@@ -1,0 +1,23 @@
+"""QoS profiles shared by every node (DESIGN.md, topic table)."""
+
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                       qos_profile_sensor_data)
+
+#: map, keepout_mask, roadmap, plan: a late subscriber still gets the last message.
+LATCHED = QoSProfile(
+    depth=1,
+    history=HistoryPolicy.KEEP_LAST,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+
+#: goal_pose, route, cmd_vel, odom and the other plain streams.
+RELIABLE = QoSProfile(
+    depth=10,
+    history=HistoryPolicy.KEEP_LAST,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+#: scan: best effort, as sensor drivers publish it.
+SENSOR = qos_profile_sensor_data

@@ -1,0 +1,1 @@
+"""pybullet simulation of the robot and a gymnasium environment. No rclpy here."""

@@ -1,0 +1,64 @@
+"""Shared pytest fixtures: an isolated ROS domain, one rclpy context per session, spinning.
+
+Node tests take the ``ros`` fixture (rclpy initialised once for the session) and spin
+with :func:`spin_until`, never an unbounded spin. The domain id is picked per test
+session so that two test runs on one machine never hear each other.
+"""
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / 'shared'
+MAPS = SHARED / 'maps'
+MOVINGAI = SHARED / 'movingai'
+DEFAULT_MAP = ROOT / 'config' / 'maps' / 'tb3_sandbox.yaml'
+PARAMS = ROOT / 'config' / 'params.yaml'
+REAL_MAPS = ['tb3_sandbox', 'depot', 'depot_keepout', 'warehouse']
+
+# Before anything imports rclpy: a domain of our own, discovery on this host only.
+os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
+os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+
+
+@pytest.fixture(scope='session')
+def ros():
+    """Initialise rclpy once for the whole session and shut it down at the end."""
+    import rclpy
+    rclpy.init()
+    yield rclpy
+    rclpy.try_shutdown()
+
+
+@pytest.fixture
+def executor(ros):
+    """A fresh multi-threaded executor; nodes added to it are destroyed afterwards."""
+    from rclpy.executors import MultiThreadedExecutor
+    ex = MultiThreadedExecutor(num_threads=4)
+    yield ex
+    for node in list(ex.get_nodes()):
+        ex.remove_node(node)
+        node.destroy_node()
+    ex.shutdown()
+
+
+def spin_until(executor, predicate, timeout=10.0, step=0.05):
+    """Spin ``executor`` until ``predicate()`` is true or ``timeout`` [s] of wall time passes.
+
+    Returns the final value of ``predicate()``.
+    """
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        executor.spin_once(timeout_sec=step)
+    return bool(predicate())
+
+
+def wait_for_subscribers(executor, publisher, timeout=5.0):
+    """Spin until ``publisher`` has at least one matched subscription (discovery)."""
+    return spin_until(executor, lambda: publisher.get_subscription_count() > 0, timeout)
