@@ -1,0 +1,179 @@
+"""map_node: serves the map, the keepout mask and the probabilistic roadmap (all latched).
+
+Publishes ``map`` and ``keepout_mask`` (nav_msgs/OccupancyGrid) and ``roadmap``
+(visualization_msgs/MarkerArray, DESIGN.md's contract), reliable + transient_local so a
+subscriber that starts later still gets them. Changing ``yaml_filename`` at runtime loads
+and publishes the new map; a file that cannot be loaded is rejected with the reason and
+the old map stays. The roadmap is rebuilt off the executor thread after every map change
+and every change of a roadmap parameter.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import rclpy
+from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from visualization_msgs.msg import MarkerArray
+
+from mdp_planner import package_paths
+from mdp_planner.core.occupancy import MapLoadError, OccupancyGrid
+from mdp_planner.core.roadmap import CONNECTIONS, SAMPLERS, build_prm
+from mdp_planner.nodes.conversions import grid_to_msg, roadmap_to_markers
+from mdp_planner.nodes.parameters import Param, ParameterSet
+from mdp_planner.nodes.qos import LATCHED
+
+MAP_PARAMS = {'yaml_filename', 'keepout_filename', 'frame_id'}
+
+
+class MapNode(Node):
+    """Load maps from map_server YAML files, publish them and the roadmap built over them."""
+
+    def __init__(self, **kwargs):
+        super().__init__('map_node', **kwargs)
+        self._loaded = {}          # path -> OccupancyGrid, filled by the on-set check
+        self._lock = threading.Lock()
+        self._generation = 0       # a newer build makes older results stale
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='roadmap')
+        self.grid = None
+        self.keepout = None
+        self.roadmap = None
+        self.map_pub = self.create_publisher(OccupancyGridMsg, 'map', LATCHED)
+        self.keepout_pub = self.create_publisher(OccupancyGridMsg, 'keepout_mask', LATCHED)
+        self.roadmap_pub = self.create_publisher(MarkerArray, 'roadmap', LATCHED)
+        self.params = ParameterSet(self, [
+            Param('yaml_filename', '', 'Nav2 map_server YAML of the map; empty = the embedded '
+                  'default map (TurtleBot3 sandbox)', check=self._check_map),
+            Param('keepout_filename', '', 'Nav2 keepout-filter mask YAML (same format as a '
+                  'map: occupied = keep out); empty = none',
+                  check=lambda v: self._check_map(v) if v.strip() else None),
+            Param('frame_id', 'map', 'Frame of the published map and roadmap',
+                  check=lambda v: None if v.strip() else 'must not be empty'),
+            Param('robot_radius', 0.2, 'Robot radius [m] the roadmap inflates obstacles by',
+                  low=0.0, high=5.0),
+            Param('allow_unknown', False, 'Let the roadmap cross unknown cells'),
+            Param('n_samples', 1500, 'Roadmap milestones to sample', low=1, high=1_000_000),
+            Param('k_neighbors', 10, 'Neighbours each milestone tries to connect to (knn)',
+                  low=1, high=100),
+            Param('connection', 'knn', 'Connection rule: k nearest, or PRM* '
+                  '(k = e(1 + 1/d) log n, Karaman & Frazzoli 2011)',
+                  choices=CONNECTIONS),
+            Param('sampler', SAMPLERS[0], 'Milestone sampler', choices=SAMPLERS),
+            Param('max_edge_length', 5.0, 'Longest roadmap edge [m]', low=0.01, high=1000.0),
+            Param('seed', 0, 'Random seed of the roadmap (same seed, same roadmap)',
+                  low=0, high=2**31 - 1),
+        ], on_change=self._on_params_changed)
+        self._load_maps()
+        self._schedule_roadmap()
+
+    # ------------------------------------------------------------------ parameters
+    def _resolve(self, path: str) -> str:
+        return str(package_paths.default_map()) if path.strip() == '' else path
+
+    def _check_map(self, path: str):
+        """Load the file now so a bad one is rejected with its reason (and never applied)."""
+        resolved = self._resolve(path)
+        try:
+            self._loaded[resolved] = OccupancyGrid.from_yaml(resolved)
+        except (MapLoadError, OSError) as exc:
+            return str(exc)
+        return None
+
+    def _on_params_changed(self, names: set):
+        if names & MAP_PARAMS:
+            self._load_maps()
+        self._schedule_roadmap()
+
+    # ------------------------------------------------------------------ maps
+    def _take(self, path: str):
+        resolved = self._resolve(path)
+        grid = self._loaded.pop(resolved, None)
+        return grid if grid is not None else OccupancyGrid.from_yaml(resolved)
+
+    def _load_maps(self):
+        frame = self.params['frame_id']
+        stamp = self.get_clock().now().to_msg()
+        try:
+            grid = self._take(self.params['yaml_filename'])
+        except (MapLoadError, OSError) as exc:
+            self.get_logger().error(f'cannot load map: {exc}; keeping the previous map')
+            return
+        self.grid = grid
+        self.map_pub.publish(grid_to_msg(grid, frame, stamp))
+        counts = [int((grid.data == v).sum()) for v in (0, 100, -1)]
+        self.get_logger().info(
+            f'published map {self._resolve(self.params["yaml_filename"])}: '
+            f'{grid.width} x {grid.height} cells at {grid.resolution} m, origin '
+            f'{grid.origin[:2]}, free/occupied/unknown cells {counts}')
+        keepout_path = self.params['keepout_filename']
+        if keepout_path.strip():
+            try:
+                self.keepout = self._take(keepout_path)
+            except (MapLoadError, OSError) as exc:
+                self.get_logger().error(f'cannot load keepout mask: {exc}')
+                return
+            self.keepout_pub.publish(grid_to_msg(self.keepout, frame, stamp))
+            self.get_logger().info(f'published keepout mask {keepout_path}')
+
+    # ------------------------------------------------------------------ roadmap
+    def _schedule_roadmap(self):
+        if self.grid is None:
+            return
+        with self._lock:
+            self._generation += 1
+            generation = self._generation
+        self._worker.submit(self._build_roadmap, generation, self.grid, dict(self.params.values))
+
+    def _build_roadmap(self, generation, grid, values):
+        try:
+            t0 = time.perf_counter()
+            roadmap = build_prm(
+                grid, n_samples=values['n_samples'], k=values['k_neighbors'],
+                robot_radius=values['robot_radius'], seed=values['seed'],
+                connection=values['connection'], sampler=values['sampler'],
+                max_edge_length=values['max_edge_length'],
+                allow_unknown=values['allow_unknown'])
+            elapsed = time.perf_counter() - t0
+        except Exception as exc:  # a failed build must never kill the node
+            self.get_logger().error(f'roadmap build failed: {exc}')
+            return
+        with self._lock:
+            if generation != self._generation:
+                return  # a newer map or parameter set is already being built
+            self.roadmap = roadmap
+        if len(roadmap.nodes) == 0:
+            self.get_logger().warning('the map has no free space for the robot: '
+                                      'publishing an empty roadmap')
+        msg = roadmap_to_markers(roadmap.nodes, roadmap.edges, values['frame_id'],
+                                 self.get_clock().now().to_msg())
+        self.roadmap_pub.publish(msg)
+        n_comp = len(np.unique(roadmap.components())) if len(roadmap.nodes) else 0
+        self.get_logger().info(
+            f'published roadmap: {len(roadmap.nodes)} nodes, {len(roadmap.edges)} edges, '
+            f'{n_comp} components, built in {elapsed * 1000:.0f} ms')
+
+    def destroy_node(self):
+        self._worker.shutdown(wait=False, cancel_futures=True)
+        return super().destroy_node()
+
+
+def main(args=None):
+    """Run map_node until interrupted."""
+    rclpy.init(args=args)
+    node = MapNode()
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,210 @@
+"""The map loader, transforms, inflation and batched segment checks (no ROS)."""
+
+import numpy as np
+import pytest
+import yaml
+from conftest import DEFAULT_MAP, MAPS, REAL_MAPS
+from PIL import Image
+
+from mdp_planner.core.occupancy import MapLoadError, OccupancyGrid
+
+
+def expected_trinary(yaml_path):
+    """Nav2 map_server trinary semantics computed independently (Pillow reads the PGM)."""
+    meta = yaml.safe_load(open(yaml_path))
+    pixels = np.asarray(Image.open(yaml_path.parent / meta['image']).convert('L'), float)
+    p = pixels / 255.0 if meta.get('negate', 0) else (255.0 - pixels) / 255.0
+    out = np.full(pixels.shape, -1, np.int8)
+    out[p > meta['occupied_thresh']] = 100
+    out[p < meta['free_thresh']] = 0
+    return np.flipud(out), meta
+
+
+@pytest.mark.parametrize('name', REAL_MAPS)
+def test_real_maps_match_map_server_semantics(name):
+    path = MAPS / f'{name}.yaml'
+    grid = OccupancyGrid.from_yaml(str(path))
+    want, meta = expected_trinary(path)
+    assert grid.data.shape == want.shape
+    assert grid.resolution == pytest.approx(meta['resolution'])
+    assert grid.origin == pytest.approx(tuple(meta['origin']))
+    for value in (0, 100, -1):
+        assert (grid.data == value).sum() == (want == value).sum(), value
+    np.testing.assert_array_equal(grid.data, want)
+
+
+def test_known_counts_and_shapes():
+    warehouse = OccupancyGrid.from_yaml(str(MAPS / 'warehouse.yaml'))
+    assert warehouse.data.shape == (1674, 1006)
+    # The shelves are unknown (grey), not occupied: a planner must not drive through them.
+    assert (warehouse.data == -1).sum() > 100_000
+    assert not warehouse.free_mask()[warehouse.data < 0].any()
+    depot = OccupancyGrid.from_yaml(str(MAPS / 'depot.yaml'))
+    assert depot.data.shape == (307, 604) and (depot.data == -1).sum() == 0
+
+
+def test_embedded_default_map_is_tb3_sandbox():
+    a = OccupancyGrid.from_yaml(str(DEFAULT_MAP))
+    b = OccupancyGrid.from_yaml(str(MAPS / 'tb3_sandbox.yaml'))
+    np.testing.assert_array_equal(a.data, b.data)
+    assert a.origin == (-10.0, -10.0, 0.0)
+
+
+def write_map(tmp_path, pixels, **meta):
+    """Write ``pixels`` (row 0 = top) as a binary PGM plus its YAML; return the YAML path."""
+    h, w = pixels.shape
+    (tmp_path / 'm.pgm').write_bytes(b'P5\n%d %d\n255\n' % (w, h) + pixels.astype(np.uint8)
+                                     .tobytes())
+    doc = dict(image='m.pgm', resolution=0.1, origin=[1.0, 2.0, 0.0], negate=0,
+               occupied_thresh=0.65, free_thresh=0.196)
+    doc.update(meta)
+    path = tmp_path / 'm.yaml'
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def test_modes_negate_and_ascii_pgm(tmp_path):
+    pixels = np.array([[0, 100, 128, 254, 255]])
+    tri = OccupancyGrid.from_yaml(str(write_map(tmp_path, pixels)))
+    assert tri.data.tolist() == [[100, -1, -1, 0, 0]]
+    neg = OccupancyGrid.from_yaml(str(write_map(tmp_path, pixels, negate=1)))
+    assert neg.data.tolist() == [[0, -1, -1, 100, 100]]
+    scale = OccupancyGrid.from_yaml(str(write_map(tmp_path, pixels, mode='scale')))
+    occ = (255 - 100) / 255
+    assert scale.data[0, 1] == round((occ - 0.196) / (0.65 - 0.196) * 100)
+    raw = OccupancyGrid.from_yaml(str(write_map(tmp_path, np.array([[0, 50, 100, 101]]),
+                                                mode='raw')))
+    assert raw.data.tolist() == [[0, 50, 100, -1]]
+    (tmp_path / 'a.pgm').write_text('P2\n# comment\n3 1\n255\n0 128 255\n')
+    doc = yaml.safe_load((tmp_path / 'm.yaml').read_text())
+    doc.update(image='a.pgm', mode='trinary', negate=0)
+    (tmp_path / 'a.yaml').write_text(yaml.safe_dump(doc))
+    assert OccupancyGrid.from_yaml(str(tmp_path / 'a.yaml')).data.tolist() == [[100, -1, 0]]
+
+
+def test_png_and_row_order(tmp_path):
+    pixels = np.full((3, 4), 255, np.uint8)
+    pixels[0, 0] = 0  # top-left of the image = last row of the grid
+    Image.fromarray(pixels).save(tmp_path / 'p.png')
+    (tmp_path / 'p.yaml').write_text(yaml.safe_dump(dict(
+        image='p.png', resolution=0.5, origin=[0, 0, 0], occupied_thresh=0.65,
+        free_thresh=0.25)))
+    grid = OccupancyGrid.from_yaml(str(tmp_path / 'p.yaml'))
+    assert grid.data[2, 0] == 100 and (grid.data == 100).sum() == 1
+    assert grid.is_free([[0.25, 1.25]]).tolist() == [False]
+    assert grid.is_free([[0.25, 0.25]]).tolist() == [True]
+
+
+@pytest.mark.parametrize('case, message', [
+    ('missing_yaml', 'not found'),
+    ('missing_image', 'image not found'),
+    ('thresholds', 'free_thresh < occupied_thresh'),
+    ('truncated', 'truncated'),
+    ('not_image', 'not a readable image'),
+    ('negative_resolution', 'resolution must be > 0'),
+    ('no_image_key', 'no "image" key'),
+    ('bad_mode', 'mode'),
+    ('not_yaml', 'YAML'),
+])
+def test_bad_input_names_the_problem(tmp_path, case, message):
+    path = write_map(tmp_path, np.zeros((4, 4)))
+    doc = yaml.safe_load(path.read_text())
+    if case == 'missing_yaml':
+        path = tmp_path / 'nope.yaml'
+    elif case == 'missing_image':
+        doc['image'] = 'nope.pgm'
+    elif case == 'thresholds':
+        doc.update(occupied_thresh=0.2, free_thresh=0.6)
+    elif case == 'truncated':
+        (tmp_path / 'm.pgm').write_bytes(b'P5\n4 4\n255\n' + bytes(7))
+    elif case == 'not_image':
+        (tmp_path / 'junk.png').write_text('this is not an image')
+        doc['image'] = 'junk.png'
+    elif case == 'negative_resolution':
+        doc['resolution'] = -0.05
+    elif case == 'no_image_key':
+        del doc['image']
+    elif case == 'bad_mode':
+        doc['mode'] = 'fancy'
+    elif case == 'not_yaml':
+        path.write_text('image: [unclosed\n')
+    if case not in ('missing_yaml', 'not_yaml'):
+        path.write_text(yaml.safe_dump(doc))
+    with pytest.raises(MapLoadError, match=message):
+        OccupancyGrid.from_yaml(str(path))
+
+
+def test_transforms_round_trip_with_yaw():
+    grid = OccupancyGrid(np.zeros((10, 20), np.int8), 0.1, (1.0, -2.0, 0.3))
+    cells = np.array([[0, 0], [19, 9], [5, 7]])
+    back = grid.world_to_cell(grid.cell_to_world(cells))
+    np.testing.assert_array_equal(back, cells)
+    assert grid.in_bounds(np.array([[-1, 0], [20, 0], [0, 10], [3, 3]])).tolist() == [
+        False, False, False, True]
+    assert grid.is_free([[np.nan, 0.0], [np.inf, 1.0]]).tolist() == [False, False]
+
+
+def test_inflation_radius_and_unknown():
+    data = np.zeros((21, 21), np.int8)
+    data[10, 10] = 100
+    data[0, 0] = -1
+    grid = OccupancyGrid(data, 0.1, (0.0, 0.0, 0.0))
+    inflated = grid.inflate(0.2)
+    # Cell centres within 0.2 m of the obstacle centre: a disk of radius 2 cells.
+    rr, cc = np.mgrid[0:21, 0:21]
+    disk = (rr - 10) ** 2 + (cc - 10) ** 2 <= 4
+    assert ((inflated.data == 100) == (disk | ((rr + cc > 0) & (rr ** 2 + cc ** 2 <= 4)))
+            ).all()
+    assert inflated.data[0, 0] == -1
+    allowed = grid.inflate(0.2, allow_unknown=True)
+    assert ((allowed.data == 100) == disk).all()
+    assert allowed.is_free(allowed.cell_to_world([[0, 0]]), allow_unknown=True)[0]
+    assert not allowed.is_free(allowed.cell_to_world([[0, 0]]))[0]
+    with pytest.raises(ValueError):
+        grid.inflate(-1.0)
+
+
+def dense_segments_free(grid, p, q, step_cells=0.25):
+    """Reference: sample each segment every quarter cell."""
+    out = []
+    for a, b in zip(p, q):
+        n = int(np.ceil(np.linalg.norm(b - a) / (grid.resolution * step_cells))) + 2
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        out.append(bool(grid.is_free(a + t * (b - a)).all()))
+    return np.array(out)
+
+
+def test_segments_agree_with_dense_reference():
+    rng = np.random.default_rng(3)
+    data = np.zeros((60, 80), np.int8)
+    for _ in range(25):
+        r, c = rng.integers(0, 55), rng.integers(0, 75)
+        data[r:r + rng.integers(1, 6), c:c + rng.integers(1, 6)] = 100
+    grid = OccupancyGrid(data, 0.05, (-1.0, 0.5, 0.0))
+    xmin, ymin, xmax, ymax = grid.bounds()
+    p = rng.uniform([xmin, ymin], [xmax, ymax], (3000, 2))
+    q = p + rng.normal(0.0, 0.8, (3000, 2))
+    exact = grid.segments_free(p, q)
+    dense = dense_segments_free(grid, p, q)
+    # The exact traversal may only be stricter than sampling (it sees cells the samples
+    # skip); where it is stricter, a finer sampling must find the blocked cell.
+    assert not (exact & ~dense).any()
+    stricter = np.flatnonzero(~exact & dense)
+    if len(stricter):
+        fine = dense_segments_free(grid, p[stricter], q[stricter], step_cells=0.002)
+        assert not fine.all()
+    assert 0.2 < exact.mean() < 0.9
+
+
+def test_segments_grazing_corners():
+    data = np.zeros((4, 4), np.int8)
+    data[1, 1] = 100  # cell (col 1, row 1) spans [1, 2) x [1, 2) in cell units
+    grid = OccupancyGrid(data, 1.0, (0.0, 0.0, 0.0))
+    p = np.array([[0.5, 0.5], [0.2, 0.99], [0.5, 2.5], [2.5, 0.5], [0.5, 1.5], [3.5, 0.2]])
+    q = np.array([[3.5, 0.5], [0.99, 3.5], [3.5, 2.5], [2.5, 3.5], [3.5, 1.5], [0.2, 3.5]])
+    got = grid.segments_free(p, q).tolist()
+    assert got == [True, True, True, True, False, False]
+    # Passing exactly through the obstacle's corner counts as touching it (conservative).
+    assert not grid.segments_free([[0.0, 0.0]], [[3.0, 3.0]])[0]
+    # Leaving the map is never free.
+    assert not grid.segments_free([[0.5, 0.5]], [[5.0, 0.5]])[0]
