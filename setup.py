@@ -44,7 +44,6 @@ setup(
     maintainer_email='dev@mdp-planner.invalid',
     description='PRM + Dijkstra planner, MDP decision layer, TD3 controller, pybullet sim.',
     license='Apache-2.0',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [f'{name} = {target}' for name, target in EXECUTABLES.items()],
     },
