@@ -1,0 +1,201 @@
+"""stack: run the whole mdp_planner stack, drive one goal, print a summary.
+
+All five nodes (map, planner, decision, controller, sim) start from one parameter file,
+either in this process on a MultiThreadedExecutor or each in its own process
+(``--processes``, talking over DDS exactly as on separate machines). Everything runs on
+sim time from sim_node's ``clock``, so a drive of minutes takes seconds. Exit status 0
+only when the robot reached the goal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from mdp_planner import package_paths
+from mdp_planner.tools.record import RunRecord, format_table
+
+#: node name -> (module, class); each module also has main() for its own process.
+NODES = {
+    'map_node': ('mdp_planner.nodes.map_node', 'MapNode'),
+    'sim_node': ('mdp_planner.nodes.sim_node', 'SimNode'),
+    'planner_node': ('mdp_planner.nodes.planner_node', 'PlannerNode'),
+    'decision_node': ('mdp_planner.nodes.decision_node', 'DecisionNode'),
+    'controller_node': ('mdp_planner.nodes.controller_node', 'ControllerNode'),
+}
+
+DEFAULT_START = (-2.0, -0.5, 0.0)   # [m, m, rad] on the embedded TurtleBot3 sandbox map
+DEFAULT_GOAL = (1.9, 0.5, 0.0)
+
+
+def parse_args(argv=None):
+    """Command-line options of the ``stack`` executable."""
+    p = argparse.ArgumentParser(prog='stack', description=__doc__.split('\n\n')[0])
+    p.add_argument('--map', default='', help='map_server YAML (default: the embedded map)')
+    p.add_argument('--start', nargs=3, type=float, metavar=('X', 'Y', 'YAW'),
+                   default=DEFAULT_START, help='robot start pose [m m rad]')
+    p.add_argument('--goal', nargs=3, type=float, metavar=('X', 'Y', 'YAW'),
+                   default=DEFAULT_GOAL, help='goal pose [m m rad]')
+    p.add_argument('--params-file', default=str(package_paths.default_params()),
+                   help='ROS parameter file for every node')
+    p.add_argument('--timeout', type=float, default=180.0, help='wall-clock limit [s]')
+    p.add_argument('--record', default='', help='write the run record (JSON) here')
+    p.add_argument('--png', default='', help='render the run to this PNG')
+    p.add_argument('--processes', action='store_true', help='one process per node')
+    p.add_argument('--blocker', nargs=2, type=float, action='append', default=[],
+                   metavar=('X', 'Y'), help='place a blocker box here when the goal is sent')
+    p.add_argument('--demo-blocker', action='store_true',
+                   help='drop a blocker on the first plan so the decision layer reroutes')
+    p.add_argument('--demo', action='store_true',
+                   help='the README demo: embedded map, default start and goal, a blocker on '
+                   'the planned route')
+    p.add_argument('-p', '--param', action='append', default=[], metavar='NODE:NAME:=VALUE',
+                   help='override one parameter of one node, e.g. planner_node:smoothing:=pso')
+    p.add_argument('--quiet', action='store_true', help='no progress line')
+    args = p.parse_args(argv)
+    if args.demo:
+        args.demo_blocker = True
+    return args
+
+
+def parse_value(text: str):
+    """A command-line parameter value as YAML would read it (number, bool, list, string)."""
+    import yaml
+    return yaml.safe_load(text)
+
+
+def node_overrides(args, map_path: str) -> dict:
+    """Per-node parameter overrides the bringup applies on top of the parameter file."""
+    overrides = {name: {'use_sim_time': True} for name in NODES}
+    overrides['sim_node'] = {'use_sim_time': False, 'start_pose': [float(v) for v in args.start]}
+    overrides['map_node']['yaml_filename'] = map_path
+    overrides['sim_node']['yaml_filename'] = map_path
+    for item in args.param:
+        node, _, rest = item.partition(':')
+        name, _, value = rest.partition(':=')
+        if node not in overrides or not name or not value:
+            raise SystemExit(f'bad --param {item!r}: expected NODE:NAME:=VALUE')
+        overrides[node][name] = parse_value(value)
+    return overrides
+
+
+def ros_param_args(values: dict) -> list:
+    """``-p name:=value`` arguments for a node process."""
+    out = []
+    for name, value in values.items():
+        if isinstance(value, bool):
+            text = 'true' if value else 'false'
+        elif isinstance(value, list):
+            text = '[' + ', '.join(repr(float(v)) for v in value) + ']'
+        else:
+            text = str(value)
+        out += ['-p', f'{name}:={text}']
+    return out
+
+
+def start_processes(args, overrides) -> list:
+    """Start every node in its own Python process; return the Popen handles."""
+    procs = []
+    for name, (module, _) in NODES.items():
+        cmd = [sys.executable, '-m', module, '--ros-args', '--params-file', args.params_file,
+               *ros_param_args(overrides[name])]
+        procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=None,
+                                      start_new_session=True))
+    return procs
+
+
+def make_nodes(overrides) -> list:
+    """Construct every node in this process with its overrides."""
+    from rclpy.parameter import Parameter
+    nodes = []
+    for name, (module, cls) in NODES.items():
+        node_cls = getattr(importlib.import_module(module), cls)
+        params = [Parameter(k, value=v) for k, v in overrides[name].items()]
+        nodes.append(node_cls(parameter_overrides=params))
+    return nodes
+
+
+def run(args) -> RunRecord:
+    """Start the stack, drive to the goal, return the record."""
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from mdp_planner.nodes.stack_monitor import StackMonitor
+
+    map_path = str(Path(args.map).resolve()) if args.map else str(package_paths.default_map())
+    record = RunRecord(map=map_path, start=list(args.start), goal=list(args.goal))
+    overrides = node_overrides(args, map_path)
+    rclpy.init(args=['--ros-args', '--params-file', args.params_file])
+    procs = start_processes(args, overrides) if args.processes else []
+    nodes = [] if args.processes else make_nodes(overrides)
+    monitor = StackMonitor(record, blockers=args.blocker, demo_blocker=args.demo_blocker,
+                           parameter_overrides=[Parameter('use_sim_time', value=True)])
+    executor = MultiThreadedExecutor(num_threads=max(4, 2 * len(nodes)))
+    for node in nodes + [monitor]:
+        executor.add_node(node)
+    wall0 = time.monotonic()
+    last_print = 0.0
+    try:
+        while time.monotonic() - wall0 < args.timeout and not monitor.done.is_set():
+            executor.spin_once(timeout_sec=0.05)
+            if not args.quiet and time.monotonic() - last_print > 0.5:
+                last_print = time.monotonic()
+                print('\r' + monitor.progress_line().ljust(79), end='', flush=True)
+            if any(p.poll() is not None for p in procs):
+                record.events.append('a node process exited early')
+                break
+        # Let the controller bring the robot to rest and the last messages land.
+        settle = time.monotonic()
+        while monitor.done.is_set() and time.monotonic() - settle < 1.0:
+            executor.spin_once(timeout_sec=0.05)
+    except KeyboardInterrupt:
+        record.events.append('interrupted')
+    finally:
+        record.wall_time = time.monotonic() - wall0
+        if not args.quiet:
+            print('\r' + monitor.progress_line().ljust(79))
+        for node in nodes + [monitor]:
+            executor.remove_node(node)
+            node.destroy_node()
+        executor.shutdown(timeout_sec=1.0)
+        for proc in procs:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGINT)
+        for proc in procs:
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+        rclpy.try_shutdown()
+    return record
+
+
+def main(argv=None):
+    """Entry point of the ``stack`` executable; exits 0 only on success."""
+    if argv is None:
+        # `ros2 run` may append ROS arguments; the stack takes its own options only.
+        argv = sys.argv[1:]
+        if '--ros-args' in argv:
+            argv = argv[:argv.index('--ros-args')]
+    args = parse_args(argv)
+    record = run(args)
+    print(format_table(record.summary()))
+    if args.record:
+        record.save(args.record)
+        print(f'record written to {args.record}')
+    if args.png:
+        from mdp_planner.tools.render import render
+        render(record, args.png)
+        print(f'picture written to {args.png}')
+    sys.exit(0 if record.success else 1)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,178 @@
+"""stack_monitor: sends the goal, drops blockers, and records a run of the whole stack.
+
+It is the tester/user side of the stack: it waits until the map, the roadmap and the
+robot's odometry are there, publishes ``goal_pose``, optionally places blockers on the
+first plan (``blockers``, geometry_msgs/PoseArray, read by sim_node), and records every
+plan, route and pose (sim time) into a :class:`~mdp_planner.tools.record.RunRecord`.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+from geometry_msgs.msg import Pose, PoseArray, PoseStamped
+from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
+from nav_msgs.msg import Odometry, Path
+from rclpy.node import Node
+from std_msgs.msg import UInt32
+from visualization_msgs.msg import MarkerArray
+
+from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_points, pose_xy_yaw,
+                                           yaw_to_quaternion)
+from mdp_planner.nodes.parameters import Param, ParameterSet
+from mdp_planner.nodes.qos import LATCHED, RELIABLE
+from mdp_planner.tools.record import RunRecord
+
+
+def point_along(points: np.ndarray, distance: float) -> np.ndarray:
+    """The point ``distance`` [m] along the polyline ``points`` (clamped to its ends)."""
+    seg = np.diff(points, axis=0)
+    lengths = np.hypot(seg[:, 0], seg[:, 1])
+    cum = np.concatenate([[0.0], np.cumsum(lengths)])
+    distance = float(np.clip(distance, 0.0, cum[-1]))
+    i = min(int(np.searchsorted(cum, distance, side='right')) - 1, len(seg) - 1)
+    if lengths[i] == 0.0:
+        return points[i]
+    return points[i] + (distance - cum[i]) / lengths[i] * seg[i]
+
+
+class StackMonitor(Node):
+    """Drive one goal through the stack and keep the record."""
+
+    def __init__(self, record: RunRecord, blockers=(), demo_blocker=False, **kwargs):
+        super().__init__('stack_monitor', **kwargs)
+        self.params = ParameterSet(self, [
+            Param('goal_tolerance', 0.3, 'Distance to the goal [m] that counts as arrived',
+                  low=0.01, high=5.0),
+            Param('blocker_distance', 1.6, 'Demo blocker: arc length [m] along the first '
+                  'plan where it is dropped', low=0.3, high=100.0),
+        ])
+        record.goal_tolerance = self.params['goal_tolerance']
+        self.record = record
+        self.lock = threading.Lock()
+        self.blockers = [list(b) for b in blockers]
+        self.demo_blocker = demo_blocker
+        self.have_map = False
+        self.pose = None
+        self.goal_sent = False
+        self.done = threading.Event()
+        self.last_progress = ''
+        self.goal_pub = self.create_publisher(PoseStamped, 'goal_pose', RELIABLE)
+        self.blocker_pub = self.create_publisher(PoseArray, 'blockers', RELIABLE)
+        self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
+        self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED)
+        self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
+        self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
+        self.create_subscription(Path, 'route', self.route_callback, RELIABLE)
+        self.create_subscription(UInt32, 'collisions', self.collisions_callback, RELIABLE)
+        self.create_timer(0.2, self.timer_callback)
+
+    def now_s(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    # ------------------------------------------------------------------ inputs
+    def map_callback(self, msg):
+        self.have_map = True
+
+    def roadmap_callback(self, msg):
+        try:
+            nodes, edges = markers_to_graph(msg)
+        except ValueError:
+            return
+        with self.lock:
+            self.record.roadmap = {'nodes': nodes.round(4).tolist(), 'edges': edges.tolist()}
+
+    def odom_callback(self, msg):
+        x, y, yaw = pose_xy_yaw(msg.pose.pose)
+        if not all(math.isfinite(v) for v in (x, y, yaw)):
+            return
+        v = math.hypot(msg.twist.twist.linear.x, msg.twist.twist.linear.y)
+        t = self.now_s()
+        with self.lock:
+            self.pose = (x, y, yaw)
+            self.record.add_pose(t, x, y, yaw, v)
+            self.record.sim_time = t
+            gx, gy = self.record.goal[:2]
+            if self.goal_sent and math.hypot(x - gx, y - gy) <= self.record.goal_tolerance:
+                if not self.record.success:
+                    self.record.events.append(f'{t:.2f}: reached the goal')
+                self.record.success = True
+                self.done.set()
+
+    def plan_callback(self, msg):
+        points = msg_to_points(msg)
+        with self.lock:
+            first = not self.record.plans
+            if self.record.add_path('plan', self.now_s(), points):
+                self.record.events.append(f'{self.now_s():.2f}: plan with {len(points)} poses')
+            if first and len(points) >= 2 and self.demo_blocker:
+                self.blockers.append(self._demo_blocker_pose(points))
+                self._publish_blockers()
+
+    def route_callback(self, msg):
+        with self.lock:
+            self.record.add_path('route', self.now_s(), msg_to_points(msg))
+
+    def collisions_callback(self, msg):
+        with self.lock:
+            self.record.collisions = int(msg.data)
+
+    # ------------------------------------------------------------------ actions
+    def _demo_blocker_pose(self, points):
+        """A blocker on the first plan, far enough from both ends that the lidar sees it."""
+        seg = np.diff(points, axis=0)
+        length = float(np.hypot(seg[:, 0], seg[:, 1]).sum())
+        s = min(self.params['blocker_distance'], max(0.5 * length, length - 1.0))
+        x, y = point_along(points, s)
+        return [float(x), float(y)]
+
+    def _publish_blockers(self):
+        msg = PoseArray()
+        msg.header.frame_id = 'map'
+        msg.header.stamp = self.get_clock().now().to_msg()
+        for x, y in self.blockers:
+            pose = Pose()
+            pose.position.x, pose.position.y = float(x), float(y)
+            pose.orientation.w = 1.0
+            msg.poses.append(pose)
+        self.blocker_pub.publish(msg)
+        self.record.blockers.append({'t': self.now_s(), 'poses': [list(b) for b in
+                                                                  self.blockers]})
+        self.record.events.append(f'{self.now_s():.2f}: {len(self.blockers)} blocker(s) placed')
+
+    def timer_callback(self):
+        if not self.goal_sent:
+            ready = (self.have_map and self.pose is not None and self.record.roadmap is not None
+                     and self.goal_pub.get_subscription_count() > 0)
+            if ready:
+                self.send_goal()
+            return
+        self.last_progress = self.progress_line()
+
+    def send_goal(self):
+        """Publish the goal (and any blockers given up front)."""
+        gx, gy, gyaw = self.record.goal
+        msg = PoseStamped()
+        msg.header.frame_id = 'map'
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.pose.position.x, msg.pose.position.y = float(gx), float(gy)
+        msg.pose.orientation = yaw_to_quaternion(float(gyaw))
+        self.goal_pub.publish(msg)
+        self.goal_sent = True
+        with self.lock:
+            self.record.events.append(f'{self.now_s():.2f}: goal sent')
+            if self.blockers:
+                self._publish_blockers()
+
+    def progress_line(self) -> str:
+        """One status line: sim time, distance to goal, route changes, collisions."""
+        with self.lock:
+            if self.pose is None:
+                return 'waiting for odometry'
+            gx, gy = self.record.goal[:2]
+            d = math.hypot(self.pose[0] - gx, self.pose[1] - gy)
+            return (f't={self.record.sim_time:7.2f} s  to goal {d:6.2f} m  '
+                    f'routes {len(self.record.routes):3d} (changes '
+                    f'{self.record.route_changes()})  collisions {self.record.collisions}')

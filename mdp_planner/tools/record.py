@@ -1,0 +1,103 @@
+"""The record of one drive: what the stack planned, routed and drove (no rclpy).
+
+Written by the bringup as JSON (``--record run.json``) and read by ``render``. Times are
+sim time [s], positions map frame [m], yaw [rad].
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from typing import List, Optional
+
+
+def path_length(points) -> float:
+    """Length [m] of a polyline given as a sequence of ``[x, y, ...]`` rows."""
+    total = 0.0
+    for a, b in zip(points, points[1:]):
+        total += math.hypot(b[0] - a[0], b[1] - a[1])
+    return total
+
+
+@dataclass
+class RunRecord:
+    """Everything a run produced, in the JSON layout ``render`` reads."""
+
+    map: str
+    start: List[float]
+    goal: List[float]
+    trajectory: List[List[float]] = field(default_factory=list)   # [t, x, y, yaw, v]
+    plans: List[dict] = field(default_factory=list)               # {t, points: [[x, y]]}
+    routes: List[dict] = field(default_factory=list)              # {t, points: [[x, y]]}
+    blockers: List[dict] = field(default_factory=list)            # {t, poses: [[x, y]], size}
+    collisions: int = 0
+    success: bool = False
+    goal_tolerance: float = 0.3
+    sim_time: float = 0.0
+    wall_time: float = 0.0
+    events: List[str] = field(default_factory=list)
+    roadmap: Optional[dict] = None                                # {nodes, edges}
+
+    def add_pose(self, t, x, y, yaw, v, min_period=0.05):
+        """Append a trajectory row unless the last one is less than ``min_period`` [s] old."""
+        if self.trajectory and t - self.trajectory[-1][0] < min_period:
+            return False
+        self.trajectory.append([float(t), float(x), float(y), float(yaw), float(v)])
+        return True
+
+    def add_path(self, kind: str, t: float, points) -> bool:
+        """Append a plan or route unless it equals the previous one of that kind."""
+        target = self.plans if kind == 'plan' else self.routes
+        pts = [[round(float(x), 4), round(float(y), 4)] for x, y in points]
+        if target and target[-1]['points'] == pts:
+            return False
+        target.append({'t': float(t), 'points': pts})
+        return True
+
+    def route_changes(self) -> int:
+        """How often the decision layer's route went somewhere new (first route excluded).
+
+        A route is republished as the robot advances; it counts as a change only when it
+        is not the continuation of the previous one (its goal-side part differs).
+        """
+        changes = 0
+        for prev, cur in zip(self.routes, self.routes[1:]):
+            a = [tuple(p) for p in prev['points'][1:]]
+            b = [tuple(p) for p in cur['points'][1:]]
+            if b and b != a[len(a) - len(b):] and cur['points']:
+                changes += 1
+        return changes
+
+    def summary(self) -> dict:
+        """The figures the bringup prints at the end of a run."""
+        first_plan = self.plans[0]['points'] if self.plans else []
+        return {
+            'plan length [m]': round(path_length(first_plan), 3),
+            'driven length [m]': round(path_length([r[1:3] for r in self.trajectory]), 3),
+            'route changes': self.route_changes(),
+            'sim time [s]': round(self.sim_time, 2),
+            'wall time [s]': round(self.wall_time, 2),
+            'collisions': self.collisions,
+            'success': self.success,
+        }
+
+    def save(self, path: str) -> None:
+        """Write the record as JSON."""
+        with open(path, 'w') as f:
+            json.dump(asdict(self), f)
+
+    @classmethod
+    def load(cls, path: str) -> 'RunRecord':
+        """Read a record written by :meth:`save`."""
+        with open(path) as f:
+            return cls(**json.load(f))
+
+
+def format_table(rows: dict) -> str:
+    """Two-column text table of ``{name: value}``."""
+    width = max(len(k) for k in rows)
+    lines = [f'{"":-<{width + 18}}']
+    lines += [f'{k:<{width}}  {v}' for k, v in rows.items()]
+    lines.append(lines[0])
+    return '\n'.join(lines)
