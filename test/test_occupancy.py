@@ -208,3 +208,10 @@ def test_segments_grazing_corners():
     assert not grid.segments_free([[0.0, 0.0]], [[3.0, 3.0]])[0]
     # Leaving the map is never free.
     assert not grid.segments_free([[0.5, 0.5]], [[5.0, 0.5]])[0]
+
+
+def test_to_yaml_round_trip(tmp_path):
+    grid = OccupancyGrid.from_yaml(str(MAPS / 'warehouse.yaml'))
+    back = OccupancyGrid.from_yaml(grid.to_yaml(str(tmp_path / 'copy.yaml')))
+    np.testing.assert_array_equal(back.data, grid.data)
+    assert back.resolution == grid.resolution and back.origin == grid.origin

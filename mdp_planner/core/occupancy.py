@@ -110,6 +110,28 @@ class OccupancyGrid:
         data = pixels_to_occupancy(pixels, alpha, mode, negate, occ_th, free_th)
         return cls(np.flipud(data), resolution, tuple(origin))
 
+    def to_yaml(self, path: str) -> str:
+        """Save as a map_server map (YAML + binary PGM beside it), as Nav2's map_saver does.
+
+        Trinary: free -> 254, occupied (>= LETHAL_THRESHOLD) -> 0, anything else -> 205,
+        with map_saver's thresholds (0.65 / 0.25), so :meth:`from_yaml` reads back
+        0 / 100 / -1 exactly. Returns the YAML path.
+        """
+        base = os.path.splitext(path)[0]
+        image = base + '.pgm'
+        pixels = np.full(self.data.shape, 205, dtype=np.uint8)
+        pixels[self.data == FREE] = 254
+        pixels[self.data >= LETHAL_THRESHOLD] = 0
+        with open(image, 'wb') as f:
+            f.write(b'P5\n%d %d\n255\n' % (self.width, self.height))
+            f.write(np.flipud(pixels).tobytes())
+        meta = {'image': os.path.basename(image), 'mode': 'trinary',
+                'resolution': self.resolution, 'origin': list(self.origin), 'negate': 0,
+                'occupied_thresh': 0.65, 'free_thresh': 0.25}
+        with open(path, 'w') as f:
+            yaml.safe_dump(meta, f, default_flow_style=None)
+        return path
+
     # ------------------------------------------------------------------ geometry
     @property
     def height(self) -> int:
