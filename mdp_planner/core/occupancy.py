@@ -114,7 +114,7 @@ class OccupancyGrid:
         """Save as a map_server map (YAML + binary PGM beside it), as Nav2's map_saver does.
 
         Trinary: free -> 254, occupied (>= LETHAL_THRESHOLD) -> 0, anything else -> 205,
-        with map_saver's thresholds (0.65 / 0.25), so :meth:`from_yaml` reads back
+        with thresholds 0.65 / 0.1 (205 is 0.196 occupied), so :meth:`from_yaml` reads back
         0 / 100 / -1 exactly. Returns the YAML path.
         """
         base = os.path.splitext(path)[0]
@@ -127,7 +127,7 @@ class OccupancyGrid:
             f.write(np.flipud(pixels).tobytes())
         meta = {'image': os.path.basename(image), 'mode': 'trinary',
                 'resolution': self.resolution, 'origin': list(self.origin), 'negate': 0,
-                'occupied_thresh': 0.65, 'free_thresh': 0.25}
+                'occupied_thresh': 0.65, 'free_thresh': 0.1}
         with open(path, 'w') as f:
             yaml.safe_dump(meta, f, default_flow_style=None)
         return path
