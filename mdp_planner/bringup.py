@@ -57,6 +57,11 @@ def parse_args(argv=None):
                    'the planned route')
     p.add_argument('-p', '--param', action='append', default=[], metavar='NODE:NAME:=VALUE',
                    help='override one parameter of one node, e.g. planner_node:smoothing:=pso')
+    p.add_argument('--nodes', nargs='+', choices=list(NODES), default=list(NODES),
+                   help='run only these nodes here (the rest run elsewhere, e.g. another '
+                   'host on the same ROS domain)')
+    p.add_argument('--serve', action='store_true',
+                   help='only run the nodes (no goal, no record) until --timeout or Ctrl-C')
     p.add_argument('--quiet', action='store_true', help='no progress line')
     args = p.parse_args(argv)
     if args.demo:
@@ -99,22 +104,25 @@ def ros_param_args(values: dict) -> list:
     return out
 
 
+def node_command(name: str, params_file: str, overrides: dict) -> list:
+    """The command line that runs node ``name`` in a process of its own."""
+    return [sys.executable, '-m', NODES[name][0], '--ros-args', '--params-file', params_file,
+            *ros_param_args(overrides)]
+
+
 def start_processes(args, overrides) -> list:
     """Start every node in its own Python process; return the Popen handles."""
-    procs = []
-    for name, (module, _) in NODES.items():
-        cmd = [sys.executable, '-m', module, '--ros-args', '--params-file', args.params_file,
-               *ros_param_args(overrides[name])]
-        procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=None,
-                                      start_new_session=True))
-    return procs
+    return [subprocess.Popen(node_command(name, args.params_file, overrides[name]),
+                             stdout=subprocess.DEVNULL, start_new_session=True)
+            for name in args.nodes]
 
 
-def make_nodes(overrides) -> list:
-    """Construct every node in this process with its overrides."""
+def make_nodes(names, overrides) -> list:
+    """Construct the nodes ``names`` in this process with their overrides."""
     from rclpy.parameter import Parameter
     nodes = []
-    for name, (module, cls) in NODES.items():
+    for name in names:
+        module, cls = NODES[name]
         node_cls = getattr(importlib.import_module(module), cls)
         params = [Parameter(k, value=v) for k, v in overrides[name].items()]
         nodes.append(node_cls(parameter_overrides=params))
@@ -134,18 +142,21 @@ def run(args) -> RunRecord:
     overrides = node_overrides(args, map_path)
     rclpy.init(args=['--ros-args', '--params-file', args.params_file])
     procs = start_processes(args, overrides) if args.processes else []
-    nodes = [] if args.processes else make_nodes(overrides)
-    monitor = StackMonitor(record, blockers=args.blocker, demo_blocker=args.demo_blocker,
-                           parameter_overrides=[Parameter('use_sim_time', value=True)])
+    nodes = [] if args.processes else make_nodes(args.nodes, overrides)
+    if not args.serve:
+        nodes.append(StackMonitor(record, blockers=args.blocker,
+                                  demo_blocker=args.demo_blocker,
+                                  parameter_overrides=[Parameter('use_sim_time', value=True)]))
+    monitor = nodes[-1] if not args.serve else None
     executor = MultiThreadedExecutor(num_threads=max(4, 2 * len(nodes)))
-    for node in nodes + [monitor]:
+    for node in nodes:
         executor.add_node(node)
     wall0 = time.monotonic()
     last_print = 0.0
     try:
-        while time.monotonic() - wall0 < args.timeout and not monitor.done.is_set():
+        while time.monotonic() - wall0 < args.timeout and not (monitor and monitor.done.is_set()):
             executor.spin_once(timeout_sec=0.05)
-            if not args.quiet and time.monotonic() - last_print > 0.5:
+            if monitor and not args.quiet and time.monotonic() - last_print > 0.5:
                 last_print = time.monotonic()
                 print('\r' + monitor.progress_line().ljust(79), end='', flush=True)
             if any(p.poll() is not None for p in procs):
@@ -153,15 +164,15 @@ def run(args) -> RunRecord:
                 break
         # Let the controller bring the robot to rest and the last messages land.
         settle = time.monotonic()
-        while monitor.done.is_set() and time.monotonic() - settle < 1.0:
+        while monitor and monitor.done.is_set() and time.monotonic() - settle < 1.0:
             executor.spin_once(timeout_sec=0.05)
     except KeyboardInterrupt:
         record.events.append('interrupted')
     finally:
         record.wall_time = time.monotonic() - wall0
-        if not args.quiet:
+        if monitor and not args.quiet:
             print('\r' + monitor.progress_line().ljust(79))
-        for node in nodes + [monitor]:
+        for node in nodes:
             executor.remove_node(node)
             node.destroy_node()
         executor.shutdown(timeout_sec=1.0)
@@ -177,8 +188,14 @@ def run(args) -> RunRecord:
     return record
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main(argv=None):
     """Entry point of the ``stack`` executable; exits 0 only on success."""
+    # SIGTERM shuts down as Ctrl-C does, so node processes are never left behind.
+    signal.signal(signal.SIGTERM, _interrupt)
     if argv is None:
         # `ros2 run` may append ROS arguments; the stack takes its own options only.
         argv = sys.argv[1:]
@@ -186,6 +203,8 @@ def main(argv=None):
             argv = argv[:argv.index('--ros-args')]
     args = parse_args(argv)
     record = run(args)
+    if args.serve:
+        return
     print(format_table(record.summary()))
     if args.record:
         record.save(args.record)
