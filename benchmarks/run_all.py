@@ -1,0 +1,55 @@
+"""make bench: run every benchmark and regenerate the README's benchmark section.
+
+Each benchmark prints its table on stdout (progress bars go to stderr) and writes JSON
+under benchmarks/results/. The README section between the two markers below is
+rewritten with each command and the table it printed. ``--quick`` passes ``--quick``
+to every benchmark (a smaller configuration, minutes instead of an hour).
+"""
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCHMARKS = ['prm', 'planner', 'decision', 'sim', 'td3', 'stack']
+START, END = '<!-- benchmarks:start -->', '<!-- benchmarks:end -->'
+
+
+def run(name, quick):
+    """Run one benchmark; return (command, stdout, seconds)."""
+    cmd = [sys.executable, f'benchmarks/{name}.py'] + (['--quick'] if quick else [])
+    t0 = time.monotonic()
+    out = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    shown = ' '.join(['python'] + cmd[1:])
+    if out.returncode != 0:
+        return shown, out.stdout + f'\n(exit status {out.returncode})', time.monotonic() - t0
+    return shown, out.stdout, time.monotonic() - t0
+
+
+def main():
+    """Run the benchmarks named on the command line (default: all) and update README."""
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    p.add_argument('names', nargs='*', default=BENCHMARKS, choices=BENCHMARKS + [[]])
+    p.add_argument('--quick', action='store_true')
+    args = p.parse_args()
+    sections = []
+    for name in args.names or BENCHMARKS:
+        print(f'== benchmarks/{name}.py', flush=True)
+        cmd, out, secs = run(name, args.quick)
+        print(out, flush=True)
+        sections.append(f'### {name}\n\n`{cmd}` ({secs:.0f} s on this machine)\n\n'
+                        f'```\n{out.strip()}\n```\n')
+    readme = ROOT / 'README.md'
+    text = readme.read_text()
+    if START in text and END in text:
+        head, rest = text.split(START, 1)
+        _, tail = rest.split(END, 1)
+        body = '\n'.join(sections)
+        readme.write_text(f'{head}{START}\n{body}\n{END}{tail}')
+        print('README.md benchmark section updated')
+
+
+if __name__ == '__main__':
+    main()

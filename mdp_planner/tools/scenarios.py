@@ -1,0 +1,41 @@
+"""Seeded start/goal pairs on a map, for end-to-end tests and the drive benchmark."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from mdp_planner.core.occupancy import OccupancyGrid
+
+
+def sample_start_goal(grid: OccupancyGrid, n_pairs: int, seed: int = 0,
+                      robot_radius: float = 0.2, min_clearance: float = 0.35,
+                      min_distance: float = 2.0, max_distance: float = 5.0,
+                      allow_unknown: bool = False) -> np.ndarray:
+    """Return ``(n_pairs, 2, 3)`` rows of start and goal poses ``[x, y, yaw]`` (m, rad).
+
+    Both poses of a pair lie in the same 4-connected component of the free space inflated
+    by ``robot_radius``, at least ``min_clearance`` [m] from any blocked cell, and
+    ``min_distance``..``max_distance`` [m] apart (straight line). Raises ValueError when
+    the map has no such pair.
+    """
+    clear = grid.clearance(allow_unknown) > max(min_clearance, robot_radius)
+    labels, count = ndimage.label(grid.inflate(robot_radius, allow_unknown)
+                                  .free_mask(allow_unknown))
+    cells = np.flatnonzero(clear.ravel() & (labels.ravel() > 0))
+    if len(cells) == 0:
+        raise ValueError('no cell has the required clearance')
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(200 * n_pairs):
+        a, b = cells[rng.integers(0, len(cells), 2)]
+        if labels.flat[a] != labels.flat[b]:
+            continue
+        pa, pb = grid.cell_to_world(np.array([[a % grid.width, a // grid.width],
+                                              [b % grid.width, b // grid.width]]))
+        if min_distance <= np.linalg.norm(pb - pa) <= max_distance:
+            yaw = rng.uniform(-np.pi, np.pi, 2)
+            out.append([[pa[0], pa[1], yaw[0]], [pb[0], pb[1], yaw[1]]])
+            if len(out) == n_pairs:
+                return np.round(np.array(out), 3)
+    raise ValueError(f'found only {len(out)} of {n_pairs} start/goal pairs')
