@@ -31,9 +31,12 @@ def run(name, quick):
 def main():
     """Run the benchmarks named on the command line (default: all) and update README."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    p.add_argument('names', nargs='*', default=BENCHMARKS, choices=BENCHMARKS + [[]])
+    p.add_argument('names', nargs='*', help=f'benchmarks to run (default: {BENCHMARKS})')
     p.add_argument('--quick', action='store_true')
     args = p.parse_args()
+    unknown = set(args.names) - set(BENCHMARKS)
+    if unknown:
+        p.error(f'unknown benchmarks {sorted(unknown)}; choose from {BENCHMARKS}')
     sections = []
     for name in args.names or BENCHMARKS:
         print(f'== benchmarks/{name}.py', flush=True)
