@@ -27,6 +27,7 @@ OCCUPIED = 100
 UNKNOWN = -1
 LETHAL_THRESHOLD = 65  # [%] occupancy at or above which a cell blocks the robot
 MODES = ('trinary', 'scale', 'raw')
+SEGMENT_SPLITS = 3  # halvings of a segment near obstacles before cell traversal
 
 
 class MapLoadError(ValueError):
@@ -250,25 +251,52 @@ class OccupancyGrid:
         Exact at grid resolution: every cell the segment passes through, plus the cells of
         both end points, is tested (the cells of an Amanatides & Woo 1987 grid traversal,
         found from the grid-line crossings, vectorised over all segments at once).
+        A segment whose cell bounding box holds no blocked cell (an O(1) summed-area
+        lookup) is free without traversal; the others are halved a few times so that only
+        the pieces near obstacles are traversed cell by cell. Same answer, less work.
         """
-        free = self.free_mask(allow_unknown)
         a = self.world_to_continuous(p)
         b = self.world_to_continuous(q)
         n = len(a)
         if n == 0:
             return np.zeros(0, dtype=bool)
-        result = np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1)
+        # Both end points inside the (convex) grid put the whole segment inside it; an end
+        # point outside lies in a cell that is not free, so such a segment is never free.
+        size = np.array([self.width, self.height], dtype=np.float64)
+        result = ((a >= 0.0) & (a < size) & (b >= 0.0) & (b < size)).all(axis=1)
         idx = np.flatnonzero(result)
         if len(idx) == 0:
             return result
-        seg, cells = traversed_cells(a[idx], b[idx])
-        inside = ((cells[:, 0] >= 0) & (cells[:, 0] < self.width)
-                  & (cells[:, 1] >= 0) & (cells[:, 1] < self.height))
-        ok = np.zeros(len(cells), dtype=bool)
-        ok[inside] = free[cells[inside, 1], cells[inside, 0]]
-        bad = np.bincount(seg[~ok], minlength=len(idx)) > 0
-        result[idx] = ~bad
+        blocked = self.blocked(allow_unknown)
+        table = self._blocked_table(allow_unknown)
+        owner, pa, pb = idx, a[idx], b[idx]
+        for _ in range(SEGMENT_SPLITS + 1):
+            lo = np.floor(np.minimum(pa, pb)).astype(np.int64)
+            hi = np.floor(np.maximum(pa, pb)).astype(np.int64) + 1
+            count = (table[hi[:, 1], hi[:, 0]] - table[lo[:, 1], hi[:, 0]]
+                     - table[hi[:, 1], lo[:, 0]] + table[lo[:, 1], lo[:, 0]])
+            busy = count > 0
+            owner, pa, pb = owner[busy], pa[busy], pb[busy]
+            if len(owner) == 0 or _ == SEGMENT_SPLITS:
+                break
+            mid = 0.5 * (pa + pb)
+            owner = np.concatenate([owner, owner])
+            pa, pb = np.concatenate([pa, mid]), np.concatenate([mid, pb])
+        if len(owner):
+            seg, cells = traversed_cells(pa, pb)
+            hit = blocked.ravel()[cells[:, 1] * self.width + cells[:, 0]]
+            result[owner[seg[hit]]] = False
         return result
+
+    def _blocked_table(self, allow_unknown: bool) -> np.ndarray:
+        """Summed-area table (H+1, W+1) of ``blocked``: ``t[r, c]`` counts rows < r, cols < c."""
+        key = ('blocked_table', bool(allow_unknown))
+        if key not in self._cache:
+            table = np.zeros((self.height + 1, self.width + 1), dtype=np.int32)
+            np.cumsum(self.blocked(allow_unknown), axis=0, dtype=np.int32, out=table[1:, 1:])
+            np.cumsum(table[1:, 1:], axis=1, out=table[1:, 1:])
+            self._cache[key] = table
+        return self._cache[key]
 
 
 def traversed_cells(a: np.ndarray, b: np.ndarray):
