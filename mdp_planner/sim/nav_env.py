@@ -1,0 +1,392 @@
+"""``LocalNavEnv``: a gymnasium environment for learning local control towards a target.
+
+The robot, lidar and motion are :class:`~mdp_planner.sim.world.World`'s (same
+kinematics, limits, contact handling and lidar geometry as ``sim_node``), run on the
+``planar`` geometry engine: exact numpy ray/box and circle/box queries on the same merged
+boxes, several times faster than pybullet's ``rayTestBatch`` for a 360-beam scan.
+
+Observation (float32, shape ``(n_sectors + 5,)``), built by :func:`build_observation`,
+which the controller node calls on a real LaserScan and odometry:
+
+====================  =========================================================  ========
+index                 meaning                                                    range
+====================  =========================================================  ========
+0 .. n-1              lidar sector k: min range of the beams whose angle lies     [0, 1]
+                      in [k w - w/2, k w + w/2), w = 2 pi / n, angle counter-
+                      clockwise from the robot's heading (sector 0 straight
+                      ahead, n/4 left, n/2 behind, 3n/4 right), divided by
+                      ``range_max``; no return (inf, NaN, or below
+                      ``range_min`` as a driver's invalid 0) reads 1
+n                     target distance / ``max_target_distance``, clipped         [0, 1]
+n+1, n+2              cos, sin of the target bearing (robot frame, x forward,    [-1, 1]
+                      y left; bearing 0 at zero distance)
+n+3                   linear velocity / ``max_linear``                           [-1, 1]
+n+4                   angular velocity / ``max_angular``                         [-1, 1]
+====================  =========================================================  ========
+
+Action: ``Box([-1, 1]^2)``, mapped by :func:`action_to_command`: ``omega = a1 *
+max_angular``; ``v = (a0 + 1) / 2 * max_linear`` (forward only) or, with
+``allow_reverse``, ``v = a0 * max_linear``. One step is ``control_dt`` s (10 Hz).
+
+Reward per step (weights in :class:`RewardConfig`)::
+
+    progress * (d_before - d_after)          # metres gained towards the target
+    + time                                   # a small cost per step
+    + proximity * max(0, 1 - c / safe)       # c: robot surface to nearest obstacle [m]
+    + goal       on reaching the target      # d <= goal_radius: terminated
+    + collision  on a contact                # the step was blocked: terminated
+
+Truncated after ``max_steps`` steps. ``info`` always carries ``is_success``,
+``collision``, ``distance`` [m] and ``kind`` (the layout).
+
+Scenes: ``difficulty`` one of ``empty``, ``cluttered``, ``corridors``, ``doors``
+(:mod:`mdp_planner.sim.obstacles`), ``mixed`` (uniform over those four) or
+``curriculum`` (``curriculum_level`` in [0, 1], settable at run time, e.g.
+``vec_env.set_attr('curriculum_level', 0.5)``, shifts the mix from empty to doors and
+raises clutter density and target distance); or a given ``grid`` (e.g. a real map).
+Start and target are drawn in free space with ``spawn_clearance``, in one connected
+component of the space the robot fits through, ``target_distance`` apart.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from scipy import ndimage
+
+from mdp_planner.core.occupancy import OccupancyGrid
+from mdp_planner.sim.obstacles import KINDS, make_layout
+from mdp_planner.sim.world import LidarConfig, RobotConfig, World
+
+N_SECTORS = 24
+MAX_TARGET_DISTANCE = 5.0  # [m] target distance that reads 1 in the observation
+EXTRA = 5  # observation entries after the sectors
+DIFFICULTIES = KINDS + ('mixed', 'curriculum')
+INVALID_BELOW = 1e-3  # [m] a reading this far under range_min is a driver's "no echo"
+
+
+# ---------------------------------------------------------------------- observation
+class SectorBinner:
+    """Min-pool fixed beam angles into ``n_sectors`` normalised sectors (see module doc)."""
+
+    def __init__(self, angles: Sequence[float], n_sectors: int = N_SECTORS,
+                 range_max: float = 3.5, range_min: float = 0.0):
+        if n_sectors < 1:
+            raise ValueError(f'n_sectors must be >= 1, got {n_sectors}')
+        if not range_max > 0.0:
+            raise ValueError(f'range_max must be > 0 m, got {range_max}')
+        angles = np.asarray(angles, dtype=np.float64).ravel()
+        width = 2.0 * math.pi / n_sectors
+        sector = np.floor(np.mod(angles + width / 2.0, 2.0 * math.pi) / width).astype(np.int64)
+        sector = np.minimum(sector, n_sectors - 1)
+        self.n_sectors = n_sectors
+        self.range_max = float(range_max)
+        self.range_min = float(range_min)
+        self._order = np.argsort(sector, kind='stable')
+        counts = np.bincount(sector, minlength=n_sectors)
+        self._present = counts > 0
+        starts = np.cumsum(counts) - counts
+        self._starts = starts[self._present]
+        self.size = len(angles)
+
+    def __call__(self, ranges) -> np.ndarray:
+        """Normalised sector minima (n_sectors,) float32 in [0, 1] of one scan [m]."""
+        r = np.asarray(ranges, dtype=np.float64).ravel()
+        if len(r) != self.size:
+            raise ValueError(f'expected {self.size} ranges, got {len(r)}')
+        r = r[self._order]
+        bad = np.isnan(r) | (r < self.range_min - INVALID_BELOW)
+        r = np.where(bad, np.inf, r)
+        out = np.ones(self.n_sectors, dtype=np.float64)
+        if len(self._starts):
+            mins = np.minimum.reduceat(r, self._starts)
+            out[self._present] = np.minimum(mins, self.range_max) / self.range_max
+        return out.astype(np.float32)
+
+
+def lidar_sectors(ranges, angles, n_sectors: int = N_SECTORS, range_max: float = 3.5,
+                  range_min: float = 0.0) -> np.ndarray:
+    """Min-pooled, normalised lidar sectors (n_sectors,) float32 of one scan.
+
+    ``ranges`` [m] at ``angles`` [rad, robot frame]; layout and conventions as in the
+    module docstring. For a fixed beam layout, reuse a :class:`SectorBinner`.
+    """
+    return SectorBinner(angles, n_sectors, range_max, range_min)(ranges)
+
+
+def target_features(target_xy, max_target_distance: float = MAX_TARGET_DISTANCE):
+    """``(distance / max_target_distance clipped to 1, cos bearing, sin bearing)``.
+
+    ``target_xy`` is the target in the robot frame [m] (x forward, y left).
+    """
+    tx, ty = float(target_xy[0]), float(target_xy[1])
+    d = math.hypot(tx, ty)
+    if d < 1e-9:
+        return 0.0, 1.0, 0.0
+    return min(d / max_target_distance, 1.0), tx / d, ty / d
+
+
+def build_observation(ranges, angles, target_xy, v: float, omega: float,
+                      n_sectors: int = N_SECTORS, range_max: float = 3.5,
+                      range_min: float = 0.0, max_linear: float = 0.22,
+                      max_angular: float = 2.84,
+                      max_target_distance: float = MAX_TARGET_DISTANCE,
+                      binner: Optional[SectorBinner] = None) -> np.ndarray:
+    """The LocalNavEnv observation (n_sectors + 5,) float32 (layout: module docstring).
+
+    ``ranges`` [m] at ``angles`` [rad] (robot frame), ``target_xy`` [m] in the robot frame,
+    ``v`` [m/s] and ``omega`` [rad/s] the current velocities. Pass a ``binner`` built for
+    the same angles to skip rebuilding it.
+    """
+    if binner is None:
+        binner = SectorBinner(angles, n_sectors, range_max, range_min)
+    obs = np.empty(binner.n_sectors + EXTRA, dtype=np.float32)
+    obs[:binner.n_sectors] = binner(ranges)
+    obs[binner.n_sectors:binner.n_sectors + 3] = target_features(target_xy, max_target_distance)
+    obs[-2] = min(max(v / max_linear, -1.0), 1.0)
+    obs[-1] = min(max(omega / max_angular, -1.0), 1.0)
+    return obs
+
+
+def action_to_command(action, max_linear: float = 0.22, max_angular: float = 2.84,
+                      allow_reverse: bool = False):
+    """Map an action in [-1, 1]^2 to ``(v [m/s], omega [rad/s])`` (clipped first)."""
+    a0 = min(max(float(action[0]), -1.0), 1.0)
+    a1 = min(max(float(action[1]), -1.0), 1.0)
+    v = a0 * max_linear if allow_reverse else 0.5 * (a0 + 1.0) * max_linear
+    return v, a1 * max_angular
+
+
+def command_to_action(v: float, omega: float, max_linear: float = 0.22,
+                      max_angular: float = 2.84, allow_reverse: bool = False) -> np.ndarray:
+    """Inverse of :func:`action_to_command` (float32 (2,), clipped to [-1, 1])."""
+    a0 = v / max_linear if allow_reverse else 2.0 * v / max_linear - 1.0
+    return np.clip(np.array([a0, omega / max_angular], dtype=np.float32), -1.0, 1.0)
+
+
+# ---------------------------------------------------------------------- environment
+@dataclass(frozen=True)
+class RewardConfig:
+    """Reward weights (formula in the module docstring)."""
+
+    progress: float = 10.0  # per metre of distance gained
+    time: float = -0.01  # per step
+    proximity: float = -0.2  # per step at contact, fading to 0 at ``safe``
+    safe: float = 0.25  # [m] surface clearance below which proximity applies
+    goal: float = 20.0
+    collision: float = -20.0
+
+
+class LocalNavEnv(gym.Env):
+    """Drive a differential-drive robot to a target a few metres away (module docstring)."""
+
+    metadata = {'render_modes': ['rgb_array'], 'render_fps': 10}
+
+    def __init__(self, difficulty: str = 'mixed', grid: Optional[OccupancyGrid] = None,
+                 n_sectors: int = N_SECTORS, control_dt: float = 0.1, max_steps: int = 400,
+                 target_distance=(1.0, 4.0), goal_radius: float = 0.2,
+                 spawn_clearance: float = 0.3, allow_reverse: bool = False,
+                 robot: RobotConfig = RobotConfig(), lidar: LidarConfig = LidarConfig(),
+                 reward: RewardConfig = RewardConfig(), physics_dt: float = 0.02,
+                 max_target_distance: float = MAX_TARGET_DISTANCE,
+                 curriculum_level: float = 0.0, allow_unknown: bool = False,
+                 engine: str = 'planar', render_mode: Optional[str] = None):
+        if grid is None and difficulty not in DIFFICULTIES:
+            raise ValueError(f'difficulty must be one of {DIFFICULTIES}, got {difficulty!r}')
+        if render_mode is not None and render_mode not in self.metadata['render_modes']:
+            raise ValueError(f'render_mode must be None or rgb_array, got {render_mode!r}')
+        if not 0.0 < target_distance[0] <= target_distance[1]:
+            raise ValueError(f'target_distance must be 0 < min <= max, got {target_distance}')
+        self.difficulty = difficulty if grid is None else 'grid'
+        self.n_sectors = int(n_sectors)
+        self.control_dt = float(control_dt)
+        self.max_steps = int(max_steps)
+        self.target_distance = (float(target_distance[0]), float(target_distance[1]))
+        self.goal_radius = float(goal_radius)
+        self.spawn_clearance = float(spawn_clearance)
+        self.allow_reverse = bool(allow_reverse)
+        self.robot = robot
+        self.lidar = lidar
+        self.reward_config = reward
+        self.max_target_distance = float(max_target_distance)
+        self.curriculum_level = float(curriculum_level)
+        self.allow_unknown = allow_unknown
+        self.render_mode = render_mode
+        self.world = World(None, robot, lidar, physics_dt=physics_dt,
+                           allow_unknown=allow_unknown, engine=engine)
+        self.binner = SectorBinner(lidar.angles, self.n_sectors, lidar.range_max,
+                                   lidar.range_min)
+        self.observation_space = spaces.Box(
+            low=np.array([0.0] * (self.n_sectors + 1) + [-1.0] * 4, dtype=np.float32),
+            high=np.ones(self.n_sectors + EXTRA, dtype=np.float32), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self._fixed = None
+        if grid is not None:
+            self._fixed = self._prepare(grid, None)
+            self.world.set_map(grid)
+        self.grid = grid
+        self.kind = self.difficulty
+        self.target = np.zeros(2)
+        self._ranges = None
+        self._steps = 0
+        self._distance = 0.0
+
+    # ------------------------------------------------------------------ scenes
+    def _prepare(self, grid: OccupancyGrid, split):
+        """Spawnable cells and the connected components of the space the robot fits in."""
+        clearance = grid.clearance(self.allow_unknown)
+        fits = clearance > self.robot.radius + grid.resolution
+        labels, _ = ndimage.label(fits, structure=np.ones((3, 3), bool))
+        spawn = np.flatnonzero((clearance >= self.spawn_clearance).ravel())
+        points = grid.cell_to_world(np.stack([spawn % grid.width, spawn // grid.width], 1))
+        return dict(grid=grid, labels=labels.ravel()[spawn], points=points, split=split)
+
+    def _pick_kind(self) -> str:
+        if self.difficulty in KINDS:
+            return self.difficulty
+        if self.difficulty == 'mixed':
+            return KINDS[int(self.np_random.integers(len(KINDS)))]
+        # Curriculum: level 0 is all empty; by level 1 the mix is mostly doors and corridors.
+        level = float(np.clip(self.curriculum_level, 0.0, 1.0))
+        weights = np.array([1.0 - level, 0.5 + level, level, 1.5 * level])
+        if level == 0.0:
+            weights = np.array([1.0, 0.0, 0.0, 0.0])
+        return KINDS[int(self.np_random.choice(len(KINDS), p=weights / weights.sum()))]
+
+    def _sample(self, scene) -> bool:
+        """Draw start and target in ``scene``; False if the scene has no valid pair."""
+        rng = self.np_random
+        points, labels = scene['points'], scene['labels']
+        if len(points) < 2:
+            return False
+        lo, hi = self.target_distance
+        if self.difficulty == 'curriculum' and self._fixed is None:
+            hi = lo + (hi - lo) * max(0.25, float(np.clip(self.curriculum_level, 0.0, 1.0)))
+        split = scene['split']
+        for _ in range(20):
+            i = int(rng.integers(len(points)))
+            d = np.hypot(*(points - points[i]).T)
+            ok = (labels == labels[i]) & (d >= lo) & (d <= hi)
+            if split is not None:
+                axis, pos = split
+                ok &= np.sign(points[:, axis] - pos) != np.sign(points[i, axis] - pos)
+            cand = np.flatnonzero(ok)
+            if len(cand):
+                j = int(cand[rng.integers(len(cand))])
+                self._start = (float(points[i, 0]), float(points[i, 1]),
+                               float(rng.uniform(-math.pi, math.pi)))
+                self.target = points[j].astype(np.float64)
+                return True
+        return False
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+        """Start an episode: new scene (unless a grid was given), start pose and target."""
+        super().reset(seed=seed)
+        for _ in range(100):
+            if self._fixed is not None:
+                scene = self._fixed
+                self.kind = 'grid'
+            else:
+                self.kind = self._pick_kind()
+                density = 1.0
+                if self.difficulty == 'curriculum':
+                    density = float(np.clip(self.curriculum_level, 0.0, 1.0))
+                layout = make_layout(self.kind, self.np_random, density)
+                scene = self._prepare(layout.grid, layout.split)
+            if self._sample(scene):
+                break
+        else:
+            raise RuntimeError('could not place a start and a target in 100 scenes')
+        if self._fixed is None:
+            self.grid = scene['grid']
+            self.world.set_map(self.grid)
+        self.world.reset(self._start, seed=int(self.np_random.integers(2**31)))
+        self._steps = 0
+        obs = self._observe()
+        self._distance = self._target_distance()
+        return obs, self._info(False, False)
+
+    def step(self, action):
+        """Apply one action for ``control_dt`` s; returns the gymnasium 5-tuple."""
+        v, omega = action_to_command(np.asarray(action, dtype=np.float64).ravel(),
+                                     self.robot.max_linear, self.robot.max_angular,
+                                     self.allow_reverse)
+        self.world.set_command(v, omega)
+        collision = self.world.step(self.control_dt)
+        self._steps += 1
+        obs = self._observe()
+        before, self._distance = self._distance, self._target_distance()
+        success = self._distance <= self.goal_radius and not collision
+        cfg = self.reward_config
+        clearance = self.world.clearance()
+        reward = cfg.progress * (before - self._distance) + cfg.time
+        reward += cfg.proximity * max(0.0, 1.0 - max(clearance, 0.0) / cfg.safe)
+        if success:
+            reward += cfg.goal
+        if collision:
+            reward += cfg.collision
+        terminated = bool(success or collision)
+        truncated = bool(self._steps >= self.max_steps and not terminated)
+        return obs, float(reward), terminated, truncated, self._info(success, collision)
+
+    def _target_distance(self) -> float:
+        return math.hypot(self.target[0] - self.world.x, self.target[1] - self.world.y)
+
+    def target_in_robot_frame(self) -> np.ndarray:
+        """The target (2,) [m] in the robot frame (x forward, y left)."""
+        dx, dy = self.target[0] - self.world.x, self.target[1] - self.world.y
+        c, s = math.cos(self.world.yaw), math.sin(self.world.yaw)
+        return np.array([c * dx + s * dy, -s * dx + c * dy])
+
+    def _observe(self) -> np.ndarray:
+        self._ranges = self.world.scan()
+        return build_observation(self._ranges, None, self.target_in_robot_frame(),
+                                 self.world.v, self.world.omega,
+                                 max_linear=self.robot.max_linear,
+                                 max_angular=self.robot.max_angular,
+                                 max_target_distance=self.max_target_distance,
+                                 binner=self.binner)
+
+    def _info(self, success: bool, collision: bool) -> dict:
+        return {'is_success': bool(success), 'collision': bool(collision),
+                'distance': self._distance, 'kind': self.kind}
+
+    # ------------------------------------------------------------------ render
+    def render(self):
+        """An RGB image (H, W, 3) uint8 of the scene: walls, lidar hits, robot, target."""
+        if self.render_mode != 'rgb_array' or self.grid is None:
+            return None
+        grid = self.grid
+        blocked = grid.blocked(self.allow_unknown)[::-1]
+        img = np.where(blocked[..., None], 40, 235).astype(np.uint8).repeat(3, axis=2)
+
+        def paint(points, colour, radius=0.0):
+            cells = grid.world_to_cell(points)
+            r = max(0, int(round(radius / grid.resolution)))
+            for dc in range(-r, r + 1):
+                for dr in range(-r, r + 1):
+                    if dc * dc + dr * dr > r * r:
+                        continue
+                    c = cells + [dc, dr]
+                    ok = grid.in_bounds(c)
+                    img[grid.height - 1 - c[ok, 1], c[ok, 0]] = colour
+
+        if self._ranges is not None:
+            r = self._ranges.astype(np.float64)
+            hit = np.isfinite(r)
+            a = self.lidar.angles[hit] + self.world.yaw
+            paint(np.stack([self.world.x + r[hit] * np.cos(a),
+                            self.world.y + r[hit] * np.sin(a)], 1), (30, 90, 230))
+        paint(self.target[None], (30, 180, 60), self.goal_radius)
+        paint(np.array([[self.world.x, self.world.y]]), (220, 40, 40), self.robot.radius)
+        return img
+
+    def close(self):
+        """Release the world."""
+        self.world.close()

@@ -1,0 +1,121 @@
+"""Procedural obstacle layouts for training the local controller (grids, no physics).
+
+Every layout is a square arena with a wall around it, drawn into an
+:class:`OccupancyGrid` (row 0 at the origin, origin (0, 0)); all rectangles are snapped to
+whole cells so that the grid and the boxes built from it agree exactly.
+
+Kinds (``KINDS``):
+
+- ``empty``: the arena walls only.
+- ``cluttered``: axis-aligned boxes 0.2-0.8 m, ``density`` scales their number (3-16).
+- ``corridors``: parallel walls 0.8-1.4 m apart with gaps, so the way runs along and
+  between corridors.
+- ``doors``: one or two walls across the arena, each with a doorway 0.6-0.9 m wide; the
+  layout's ``split`` says where, so start and target can be put on opposite sides.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Tuple
+
+import numpy as np
+
+from mdp_planner.core.occupancy import OCCUPIED, OccupancyGrid
+
+KINDS = ('empty', 'cluttered', 'corridors', 'doors')
+ARENA_SIZE = 8.0  # [m] side of the square arena
+RESOLUTION = 0.05  # [m/cell]
+WALL = 0.1  # [m] wall thickness
+
+
+@dataclass
+class Layout:
+    """A generated layout: the grid and, for ``doors``, the dividing wall.
+
+    ``split`` is ``(axis, coordinate)``: the first door wall lies at x = coordinate
+    (axis 0) or y = coordinate (axis 1) [m], map frame; None for other kinds.
+    """
+
+    grid: OccupancyGrid
+    kind: str
+    split: Optional[Tuple[int, float]] = None
+
+
+def _cells(value: float, resolution: float) -> int:
+    return int(round(value / resolution))
+
+
+def _fill(data: np.ndarray, x0: float, y0: float, x1: float, y1: float, resolution: float):
+    """Occupy the cells of the rectangle [x0, x1] x [y0, y1] [m], snapped to cells."""
+    h, w = data.shape
+    c0, c1 = sorted((_cells(x0, resolution), _cells(x1, resolution)))
+    r0, r1 = sorted((_cells(y0, resolution), _cells(y1, resolution)))
+    c0, r0 = max(c0, 0), max(r0, 0)
+    c1, r1 = min(max(c1, c0 + 1), w), min(max(r1, r0 + 1), h)
+    data[r0:r1, c0:c1] = OCCUPIED
+
+
+def make_layout(kind: str, rng: np.random.Generator, density: float = 1.0,
+                size: float = ARENA_SIZE, resolution: float = RESOLUTION) -> Layout:
+    """Generate a ``kind`` layout (see the module docstring) from ``rng``.
+
+    ``density`` in [0, 1] scales how many obstacles a layout gets (curriculum).
+    """
+    if kind not in KINDS:
+        raise ValueError(f'kind must be one of {KINDS}, got {kind!r}')
+    density = float(np.clip(density, 0.0, 1.0))
+    n = _cells(size, resolution)
+    data = np.zeros((n, n), dtype=np.int8)
+    for x0, y0, x1, y1 in ((0, 0, size, WALL), (0, size - WALL, size, size),
+                           (0, 0, WALL, size), (size - WALL, 0, size, size)):
+        _fill(data, x0, y0, x1, y1, resolution)
+    split = None
+    if kind == 'cluttered':
+        count = int(round(3 + 13 * density * rng.uniform(0.6, 1.0)))
+        for _ in range(count):
+            sx, sy = rng.uniform(0.2, 0.8, 2)
+            cx, cy = rng.uniform(0.5, size - 0.5, 2)
+            _fill(data, cx - sx / 2, cy - sy / 2, cx + sx / 2, cy + sy / 2, resolution)
+    elif kind == 'corridors':
+        axis = int(rng.integers(2))
+        pos = rng.uniform(0.8, 1.4)
+        while pos < size - 0.8:
+            lo = 0.0
+            # Each wall is broken by 1-3 gaps of 0.6-1.2 m.
+            cuts = np.sort(rng.uniform(0.5, size - 0.5, int(rng.integers(1, 4))))
+            for cut in cuts:
+                gap = rng.uniform(0.6, 1.2)
+                _wall(data, axis, pos, lo, cut - gap / 2, resolution)
+                lo = cut + gap / 2
+            _wall(data, axis, pos, lo, size, resolution)
+            pos += rng.uniform(0.8, 1.4)
+    elif kind == 'doors':
+        axis = int(rng.integers(2))
+        walls = 1 + int(rng.random() < 0.5 * density)
+        coords = (np.sort(rng.uniform(0.3, 0.7, walls)) if walls == 1
+                  else np.array([rng.uniform(0.25, 0.4), rng.uniform(0.6, 0.75)])) * size
+        for pos in coords:
+            door = rng.uniform(0.6, 0.9)
+            at = rng.uniform(0.8, size - 0.8)
+            _wall(data, axis, pos, 0.0, at - door / 2, resolution)
+            _wall(data, axis, pos, at + door / 2, size, resolution)
+        split = (axis, float(coords[0]))
+        count = int(round(6 * density * rng.random()))
+        for _ in range(count):  # a little clutter in the rooms
+            sx, sy = rng.uniform(0.2, 0.5, 2)
+            cx, cy = rng.uniform(0.5, size - 0.5, 2)
+            if np.min(np.abs(coords - (cx if axis == 0 else cy))) < 1.0:
+                continue  # keep doorways clear
+            _fill(data, cx - sx / 2, cy - sy / 2, cx + sx / 2, cy + sy / 2, resolution)
+    return Layout(OccupancyGrid(data, resolution, (0.0, 0.0, 0.0)), kind, split)
+
+
+def _wall(data, axis: int, pos: float, lo: float, hi: float, resolution: float):
+    """A wall of thickness WALL at x = pos (axis 0) or y = pos (axis 1) from lo to hi [m]."""
+    if hi - lo < resolution:
+        return
+    if axis == 0:
+        _fill(data, pos - WALL / 2, lo, pos + WALL / 2, hi, resolution)
+    else:
+        _fill(data, lo, pos - WALL / 2, hi, pos + WALL / 2, resolution)
