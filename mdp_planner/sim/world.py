@@ -96,11 +96,10 @@ class LidarConfig:
 # ---------------------------------------------------------------------- geometry
 def _runs(mask: np.ndarray) -> np.ndarray:
     """Length of the run of True cells starting at each cell and going along axis 1."""
-    h, w = mask.shape
-    run = np.zeros((h, w + 1), dtype=np.int32)
-    for c in range(w - 1, -1, -1):
-        run[:, c] = np.where(mask[:, c], run[:, c + 1] + 1, 0)
-    return run[:, :w]
+    idx = np.arange(mask.shape[1])
+    stop = np.where(mask, mask.shape[1], idx)  # the first False at or after each cell
+    stop = np.minimum.accumulate(stop[:, ::-1], axis=1)[:, ::-1]
+    return (stop - idx).astype(np.int32)
 
 
 def merge_rectangles(allowed: np.ndarray, required: Optional[np.ndarray] = None) -> np.ndarray:
@@ -191,6 +190,7 @@ class PlanarEngine:
         self.range_max = range_max
         self._static = np.zeros((0, 5))
         self._blockers = np.zeros((0, 5))
+        self._table_key = None
         self._rebuild()
 
     def set_static(self, boxes: np.ndarray):
@@ -241,25 +241,24 @@ class PlanarEngine:
         lx, ly = self._local(x, y)
         qx = np.abs(lx) - self._hx
         qy = np.abs(ly) - self._hy
-        gap = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
-        near = np.flatnonzero(gap <= self.range_max)
+        near = np.flatnonzero(np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
+                              <= self.range_max)
         if len(near) == 0:
             return result
         inside = (qx[near] <= 0.0) & (qy[near] <= 0.0)
-        # Angles of the four corners seen from (x, y), relative to the centre's direction.
-        cx, cy = self._cx[near] - x, self._cy[near] - y
-        hx, hy, c, s = self._hx[near], self._hy[near], self._c[near], self._s[near]
-        centre = np.arctan2(cy, cx)
-        sx = np.array([1.0, 1.0, -1.0, -1.0])
-        sy = np.array([1.0, -1.0, 1.0, -1.0])
-        kx = cx[:, None] + c[:, None] * hx[:, None] * sx - s[:, None] * hy[:, None] * sy
-        ky = cy[:, None] + s[:, None] * hx[:, None] * sx + c[:, None] * hy[:, None] * sy
-        rel = np.arctan2(ky, kx) - centre[:, None]
+        lx, ly, hx, hy = lx[near], ly[near], self._hx[near], self._hy[near]
+        # Angles of the four corners seen from (x, y), relative to the centre's direction
+        # (box frame: the box's own yaw is added back after).
+        xs = np.stack([-hx - lx, hx - lx], axis=1)
+        ys = np.stack([-hy - ly, hy - ly], axis=1)
+        centre = np.arctan2(-ly, -lx)
+        rel = np.arctan2(ys[:, :, None], xs[:, None, :]).reshape(-1, 4) - centre[:, None]
         rel = (rel + np.pi) % TWO_PI - np.pi
-        lo = (centre + rel.min(axis=1) - angle0) / increment
-        hi = (centre + rel.max(axis=1) - angle0) / increment
-        k0 = np.ceil(lo - 1e-9).astype(np.int64)
-        k1 = np.floor(hi + 1e-9).astype(np.int64)
+        base = centre - angle0
+        if not self._aligned:
+            base = base + np.arctan2(self._s[near], self._c[near])
+        k0 = np.ceil((base + rel.min(axis=1)) / increment - 1e-9).astype(np.int64)
+        k1 = np.floor((base + rel.max(axis=1)) / increment + 1e-9).astype(np.int64)
         k0[inside], k1[inside] = 0, n - 1
         if full_circle:
             k1 = np.minimum(k1, k0 + n - 1)
@@ -270,15 +269,19 @@ class PlanarEngine:
         if total == 0:
             return result
         box = np.repeat(np.arange(len(near)), count)
-        k = np.arange(total) - np.repeat(np.cumsum(count) - count, count) + k0[box]
+        k = np.arange(total) + np.repeat(k0 - (np.cumsum(count) - count), count)
         if full_circle:
             k %= n
-        a = angle0 + increment * k
-        ca, sa = np.cos(a), np.sin(a)
-        cb, sb = c[box], s[box]
-        dx, dy = ca * cb + sa * sb, sa * cb - ca * sb
-        ox, oy = lx[near][box], ly[near][box]
-        bx, by = hx[box], hy[box]
+        # Beam directions from a cached table: cos(angle0 + k inc) by the sum formula.
+        ct, st = self._table(increment, n)
+        c0, s0 = math.cos(angle0), math.sin(angle0)
+        ca, sa = (c0 * ct - s0 * st)[k], (s0 * ct + c0 * st)[k]
+        if self._aligned:
+            dx, dy = ca, sa
+        else:
+            cb, sb = self._c[near][box], self._s[near][box]
+            dx, dy = ca * cb + sa * sb, sa * cb - ca * sb
+        ox, oy, bx, by = lx[box], ly[box], hx[box], hy[box]
         with np.errstate(divide='ignore', invalid='ignore'):
             ix, iy = 1.0 / dx, 1.0 / dy
             t1x, t2x = (-bx - ox) * ix, (bx - ox) * ix
@@ -286,10 +289,17 @@ class PlanarEngine:
             # fmin/fmax skip the NaN of a ray lying exactly on a slab face.
             tmin = np.fmax(np.fmin(t1x, t2x), np.fmin(t1y, t2y))
             tmax = np.fmin(np.fmax(t1x, t2x), np.fmax(t1y, t2y))
-        t = np.where((tmax >= tmin) & (tmax >= 0.0), np.maximum(tmin, 0.0), np.inf)
-        np.minimum.at(result, k, t)
+        tmin[(tmax < tmin) | (tmax < 0.0)] = np.inf
+        np.minimum.at(result, k, np.maximum(tmin, 0.0))
         result[result > self.range_max] = np.inf
         return result
+
+    def _table(self, increment: float, n: int):
+        key = (increment, n)
+        if self._table_key != key:
+            a = increment * np.arange(n)
+            self._table_key, self._table_value = key, (np.cos(a), np.sin(a))
+        return self._table_value
 
     def close(self):
         pass
