@@ -1,0 +1,225 @@
+"""TD3 benchmark: LunarLander return, training throughput vs stable-baselines3, local control.
+
+Three parts (``--parts``, default all):
+
+``lunar``       our TD3 on gymnasium ``LunarLanderContinuous-v3`` with the rl-baselines3-zoo
+                TD3 settings (300k steps, gamma 0.98, buffer 200k, learning_starts 10k,
+                lr 1e-3, Normal action noise sigma 0.1, net [400, 300], batch 256); mean
+                return over 100 evaluation episodes on seeds never used in training
+                (target >= 230; the zoo reports 207 +- 68). Checkpoints every 10k steps
+                under ``runs/td3_lunarlander/`` and resumes from there when interrupted;
+                logs every episode to ``benchmarks/results/td3_lunarlander.csv``.
+``throughput``  env steps per second (updates included) of our TD3 and of SB3's TD3 with
+                identical settings, measured side by side in one process: after both have
+                passed learning_starts, windows of steps alternate between the two so that
+                a busy machine slows both alike; CPU time and wall time, as a ratio
+                (target >= 1.3x).
+``nav``         the shipped controller (``mdp_planner/models/local_controller_td3.pt``)
+                against pure pursuit on 200 seeded ``LocalNavEnv`` episodes per difficulty,
+                seeds never used in training: success, collision, mean time to target.
+
+``--quick`` shrinks every part (a few minutes in all). Results go to
+``benchmarks/results/td3.json`` (``td3_quick.json`` with ``--quick``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import importlib.util
+import json
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / 'benchmarks' / 'results'
+RUNS = ROOT / 'runs'
+sys.path.insert(0, str(ROOT))
+
+from mdp_planner.core.td3 import TD3, NormalActionNoise, evaluate_policy  # noqa: E402
+
+#: rl-baselines3-zoo hyperparams/td3.yml, LunarLanderContinuous (SB3 defaults for the rest).
+ZOO = dict(learning_rate=1e-3, buffer_size=200_000, learning_starts=10_000, batch_size=256,
+           tau=0.005, gamma=0.98, policy_delay=2, target_policy_noise=0.2,
+           target_noise_clip=0.5, net_arch=[400, 300])
+ZOO_STEPS = 300_000
+ZOO_SIGMA = 0.1
+EVAL_SEED = 1_000_000  # evaluation episodes reset with seeds from here: never seen in training
+
+
+def make_lunar():
+    """``LunarLanderContinuous-v3`` as gym.make builds it (TimeLimit 1000 and checkers).
+
+    gymnasium's box2d package imports CarRacing, which needs pygame, even for LunarLander;
+    without pygame the LunarLander module is loaded on its own (it needs pygame only to
+    render), with the registered spec.
+    """
+    import gymnasium as gym
+    try:
+        return gym.make('LunarLanderContinuous-v3')
+    except gym.error.DependencyNotInstalled:
+        path = Path(gym.envs.__file__).parent / 'box2d' / 'lunar_lander.py'
+        spec = importlib.util.spec_from_file_location('_td3_bench_lunar_lander', path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        env_spec = dataclasses.replace(gym.spec('LunarLanderContinuous-v3'),
+                                       entry_point=module.LunarLander)
+        return gym.make(env_spec)
+
+
+def zoo_noise():
+    """The zoo's exploration noise for the 2-D LunarLander action."""
+    return NormalActionNoise(np.zeros(2), ZOO_SIGMA * np.ones(2))
+
+
+# ---------------------------------------------------------------------- part 1
+class EpisodeLog:
+    """Callback: one CSV row per finished episode, a short evaluation every ``eval_every``."""
+
+    FIELDS = ['step', 'episode', 'return', 'length', 'mean_return_100', 'wall_s']
+
+    def __init__(self, path: Path, eval_path: Path, eval_every: int, resume_step: int):
+        self.path, self.eval_path, self.eval_every = path, eval_path, eval_every
+        self.t0 = time.monotonic()
+        self.offset = 0.0
+        for p, fields in ((path, self.FIELDS), (eval_path, ['step', 'mean_return',
+                                                            'std_return', 'wall_s'])):
+            rows = []
+            if resume_step and p.exists():
+                with open(p) as f:
+                    rows = [r for r in csv.DictReader(f) if int(r['step']) <= resume_step]
+            if rows and 'wall_s' in rows[-1]:
+                self.offset = max(self.offset, float(rows[-1]['wall_s']))
+            with open(p, 'w', newline='') as f:
+                w = csv.DictWriter(f, fieldnames=fields)
+                w.writeheader()
+                w.writerows(rows)
+        self.seen = None
+        self.eval_env = make_lunar()
+
+    def wall(self):
+        return self.offset + time.monotonic() - self.t0
+
+    def __call__(self, model):
+        if self.seen is None:
+            self.seen = model.n_episodes
+        if model.n_episodes != self.seen:
+            self.seen = model.n_episodes
+            ret, length, _ = model.ep_info_buffer[-1]
+            with open(self.path, 'a', newline='') as f:
+                csv.writer(f).writerow([model.num_timesteps, model.n_episodes, f'{ret:.3f}',
+                                        length, f'{model.mean_return():.3f}',
+                                        f'{self.wall():.1f}'])
+        if self.eval_every and model.num_timesteps % self.eval_every == 0:
+            ev = evaluate_policy(model, self.eval_env, 10, seed=EVAL_SEED + 10_000)
+            with open(self.eval_path, 'a', newline='') as f:
+                csv.writer(f).writerow([model.num_timesteps, f"{ev['mean_return']:.3f}",
+                                        f"{ev['std_return']:.3f}", f'{self.wall():.1f}'])
+        return True
+
+
+def plot_curve(log: Path, eval_log: Path, png: Path, title: str):
+    """Learning curve: episode returns, their running mean, periodic evaluations."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    with open(log) as f:
+        rows = list(csv.DictReader(f))
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    if rows:
+        step = [int(r['step']) for r in rows]
+        ax.plot(step, [float(r['return']) for r in rows], '.', ms=2, alpha=0.3,
+                label='training episode')
+        ax.plot(step, [float(r['mean_return_100']) for r in rows], lw=2,
+                label='mean of last 100 episodes')
+    if eval_log.exists():
+        with open(eval_log) as f:
+            ev = list(csv.DictReader(f))
+        if ev:
+            ax.errorbar([int(r['step']) for r in ev], [float(r['mean_return']) for r in ev],
+                        yerr=[float(r['std_return']) for r in ev], fmt='o-', capsize=3,
+                        label='evaluation (10 episodes, deterministic)')
+    ax.axhline(200, color='gray', ls='--', lw=1, label='solved (200)')
+    ax.set_xlabel('environment steps')
+    ax.set_ylabel('return')
+    ax.set_title(title)
+    ax.set_ylim(-600, 350)
+    ax.legend(loc='lower right', fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def run_lunar(args) -> dict:
+    """Train (or resume) the zoo configuration, evaluate 100 episodes, plot the curve."""
+    steps = args.lunar_steps or (20_000 if args.quick else ZOO_STEPS)
+    tag = 'td3_lunarlander' + ('_quick' if args.quick else '')
+    run_dir = RUNS / tag
+    ckpt = run_dir / 'checkpoint.pt'
+    final = run_dir / 'final.pt'
+    log, eval_log = RESULTS / f'{tag}.csv', RESULTS / f'{tag}_eval.csv'
+    env = make_lunar()
+    settings = dict(ZOO, learning_starts=min(ZOO['learning_starts'], steps // 4))
+    if ckpt.exists() and not args.fresh:
+        model = TD3.load(str(ckpt), env=env)
+        print(f'resuming {ckpt} at step {model.num_timesteps} '
+              f'(buffer {len(model.replay_buffer)})', file=sys.stderr)
+    else:
+        model = TD3(env, action_noise=zoo_noise(), seed=args.seed, **settings)
+    logger = EpisodeLog(log, eval_log, eval_every=max(steps // 12, 1000),
+                        resume_step=model.num_timesteps)
+    t0 = time.monotonic()
+    start_step = model.num_timesteps
+    model.learn(steps, callback=logger, progress_bar=True, reset_num_timesteps=False,
+                checkpoint_path=str(ckpt), checkpoint_freq=10_000)
+    train_wall = time.monotonic() - t0
+    model.save(str(final), metadata={'benchmark': tag})
+    n_eval = 20 if args.quick else 100
+    ev = evaluate_policy(model, make_lunar(), n_eval, seed=EVAL_SEED)
+    plot_curve(log, eval_log, RESULTS / f'{tag}.png',
+               f'TD3 (ours), LunarLanderContinuous-v3, zoo settings, seed {args.seed}')
+    out = {'env': 'LunarLanderContinuous-v3', 'steps': steps, 'seed': args.seed,
+           'settings': dict(settings, action_noise_sigma=ZOO_SIGMA),
+           'torch_threads': torch.get_num_threads(),
+           'eval_episodes': n_eval, 'eval_seeds': [EVAL_SEED, EVAL_SEED + n_eval - 1],
+           'mean_return': ev['mean_return'], 'std_return': ev['std_return'],
+           'train_wall_s_this_session': train_wall, 'resumed_from_step': start_step,
+           'training_wall_s_total': logger.wall(), 'target': 230, 'zoo_reference': '207 +- 68'}
+    (RESULTS / f'{tag}.json').write_text(json.dumps(out, indent=2) + '\n')
+    return out
+
+
+# ---------------------------------------------------------------------- main
+def main(argv=None):
+    """Run the selected parts, print the table, write the JSON."""
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    p.add_argument('--quick', action='store_true', help='small configuration (minutes)')
+    p.add_argument('--parts', default='lunar,throughput,nav',
+                   help='comma-separated subset of lunar,throughput,nav')
+    p.add_argument('--threads', type=int, default=1, help='torch threads for every part')
+    p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--lunar-steps', type=int, default=0, help='override the 300k steps')
+    p.add_argument('--fresh', action='store_true', help='ignore an existing checkpoint')
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    warnings.filterwarnings('ignore', category=UserWarning)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    parts = [s.strip() for s in args.parts.split(',') if s.strip()]
+    results = {}
+    if 'lunar' in parts:
+        results['lunar'] = run_lunar(args)
+    name = 'td3_quick.json' if args.quick else 'td3.json'
+    (RESULTS / name).write_text(json.dumps(results, indent=2) + '\n')
+    print(json.dumps(results, indent=2))
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,619 @@
+"""TD3, Twin Delayed DDPG (Fujimoto, van Hoof & Meger 2018, arXiv:1802.09477), CleanRL-style.
+
+The whole algorithm is in :meth:`TD3._train_step`:
+
+1. twin critics, the smaller of the two target values in the Bellman target (clipped double Q);
+2. target policy smoothing: clipped Gaussian noise on the target action;
+3. delayed policy updates: the actor and both target networks move every ``policy_delay``
+   critic updates, the targets by Polyak averaging with rate ``tau``.
+
+Exploration adds Gaussian noise to the actor's action. The interface follows
+stable-baselines3 (``TD3(env, ...)``, ``learn``, ``predict``, ``save``, ``TD3.load``) so
+that swapping in SB3 for a comparison is one line. Speed on a CPU comes from a fused twin
+critic (both critics in one module; (in, out) weight layout, plain GEMMs), the replay
+buffer's numpy arrays shared with torch without copies, fused Adam and a single
+``_foreach_lerp_`` for the Polyak update, and no critic weight gradients in the actor step.
+
+Actions are kept in [-1, 1] inside the agent (actor, noise, replay buffer) and scaled to
+the environment's Box bounds only when they are sent to the environment.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import os
+import tempfile
+import time
+from typing import Callable, Optional, Sequence, Union
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+FORMAT = 'mdp_planner.td3'
+FORMAT_VERSION = 1
+
+
+class ModelLoadError(ValueError):
+    """A model file is missing, unreadable or not a TD3 model written by :meth:`TD3.save`."""
+
+
+class NormalActionNoise:
+    """Gaussian exploration noise N(``mean``, ``sigma``) in the normalised action space [-1, 1].
+
+    Same constructor as stable-baselines3's; samples come from the agent's seeded generator.
+    """
+
+    def __init__(self, mean, sigma):
+        self.mean = np.asarray(mean, dtype=np.float32)
+        self.sigma = np.asarray(sigma, dtype=np.float32)
+
+    def sample(self, rng: np.random.Generator) -> np.ndarray:
+        """One noise vector drawn from ``rng``."""
+        return (self.mean + self.sigma * rng.standard_normal(self.sigma.shape)).astype(
+            np.float32)
+
+    def __repr__(self):
+        return f'NormalActionNoise(mean={self.mean.tolist()}, sigma={self.sigma.tolist()})'
+
+
+class ReplayBuffer:
+    """Fixed-size ring buffer of transitions in preallocated float32 numpy arrays.
+
+    The torch views share memory with the arrays, so a sampled batch is one gather per
+    field and no conversion. ``terminated`` (not ``truncated``) is stored: a time-limit
+    end still bootstraps from the next observation.
+    """
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int):
+        self.capacity = int(capacity)
+        self.obs = np.zeros((self.capacity, obs_dim), dtype=np.float32)
+        self.next_obs = np.zeros((self.capacity, obs_dim), dtype=np.float32)
+        self.actions = np.zeros((self.capacity, act_dim), dtype=np.float32)
+        self.rewards = np.zeros((self.capacity, 1), dtype=np.float32)
+        self.terminated = np.zeros((self.capacity, 1), dtype=np.float32)
+        self._fields = (self.obs, self.actions, self.rewards, self.next_obs, self.terminated)
+        self._tensors = tuple(torch.from_numpy(a) for a in self._fields)
+        self.pos = 0
+        self.size = 0
+
+    def __len__(self):
+        return self.size
+
+    def add(self, obs, next_obs, action, reward: float, terminated: bool):
+        """Store one transition, overwriting the oldest when full."""
+        i = self.pos
+        self.obs[i] = obs
+        self.next_obs[i] = next_obs
+        self.actions[i] = action
+        self.rewards[i, 0] = reward
+        self.terminated[i, 0] = terminated
+        self.pos = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch_size: int, rng: np.random.Generator):
+        """``(obs, actions, rewards, next_obs, terminated)`` tensors of ``batch_size`` rows."""
+        idx = torch.from_numpy(rng.integers(0, self.size, size=batch_size))
+        return tuple(t.index_select(0, idx) for t in self._tensors)
+
+    def state_dict(self) -> dict:
+        """The stored transitions (only the filled rows) and the write position."""
+        n = self.size
+        return {'capacity': self.capacity, 'pos': self.pos, 'size': n,
+                'fields': [torch.from_numpy(a[:n].copy()) for a in self._fields]}
+
+    def load_state_dict(self, state: dict):
+        """Restore from :meth:`state_dict` (the capacity must match)."""
+        if int(state['capacity']) != self.capacity:
+            raise ValueError(f"replay buffer capacity {state['capacity']} != {self.capacity}")
+        n = int(state['size'])
+        for a, t in zip(self._fields, state['fields']):
+            a[:n] = t.numpy()
+        self.pos, self.size = int(state['pos']), n
+
+
+class Dense(nn.Module):
+    """Affine layer y = x W + b with W stored (in, out): a plain GEMM, which MKL runs faster
+    on this layout than on nn.Linear's (out, in). Initialised exactly like ``nn.Linear``.
+    """
+
+    def __init__(self, n_in: int, n_out: int):
+        super().__init__()
+        ref = nn.Linear(n_in, n_out)
+        self.weight = nn.Parameter(ref.weight.detach().t().contiguous())
+        self.bias = nn.Parameter(ref.bias.detach().clone())
+
+    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        if detach:
+            return torch.addmm(self.bias.detach(), x, self.weight.detach())
+        return torch.addmm(self.bias, x, self.weight)
+
+
+class MLP(nn.Module):
+    """Dense layers of ``sizes`` with ReLU between them (no activation after the last).
+
+    ``forward(x, detach=True)`` treats the weights as constants: gradients flow to the
+    input only, which is all the actor update needs from the critic.
+    """
+
+    def __init__(self, sizes: Sequence[int]):
+        super().__init__()
+        self.layers = nn.ModuleList(Dense(sizes[i], sizes[i + 1])
+                                    for i in range(len(sizes) - 1))
+
+    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            x = layer(x, detach)
+            if i < last:
+                x = torch.relu_(x)  # in place: the matmul's backward needs its inputs only
+        return x
+
+
+class Actor(nn.Module):
+    """Deterministic policy mu(s) in [-1, 1]^act_dim (tanh output)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int]):
+        super().__init__()
+        self.net = MLP([obs_dim, *hidden, act_dim])
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs))
+
+
+class TwinCritic(nn.Module):
+    """The two Q(s, a) networks of TD3 in one module; both see the same (s, a) batch."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int]):
+        super().__init__()
+        self.q_nets = nn.ModuleList(MLP([obs_dim + act_dim, *hidden, 1]) for _ in range(2))
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor):
+        """``(Q1, Q2)``, each of shape (B, 1)."""
+        x = torch.cat([obs, act], dim=1)
+        return self.q_nets[0](x), self.q_nets[1](x)
+
+    def q1(self, obs: torch.Tensor, act: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        """The first critic only, shape (B, 1).
+
+        ``detach=True`` treats the critic's weights as constants, so the actor's backward
+        pass computes gradients for the action only (not for the critic's weights).
+        """
+        return self.q_nets[0](torch.cat([obs, act], dim=1), detach)
+
+
+def _space_to_dict(space: gym.spaces.Box) -> dict:
+    return {'low': torch.as_tensor(space.low).clone(), 'high': torch.as_tensor(space.high).clone(),
+            'dtype': str(np.dtype(space.dtype))}
+
+
+def _space_from_dict(d: dict) -> gym.spaces.Box:
+    return gym.spaces.Box(low=d['low'].numpy(), high=d['high'].numpy(), dtype=np.dtype(d['dtype']))
+
+
+def _check_box(space, what: str) -> gym.spaces.Box:
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        raise TypeError(f'TD3 needs a 1-D Box {what} space, got {space}')
+    return space
+
+
+class TD3:
+    """Twin Delayed DDPG for one gymnasium environment with 1-D Box observations and actions.
+
+    Arguments follow stable-baselines3's TD3 (one env step, one gradient step). ``net_arch``
+    is a list of hidden sizes for actor and critics, or ``{'pi': [...], 'qf': [...]}``.
+    ``action_noise`` is a :class:`NormalActionNoise`, a float (sigma of zero-mean noise)
+    or None. ``learning_rate`` may be a callable of the remaining progress (1 -> 0).
+    Acting and training run on ``device``; ``torch.set_num_threads`` is left to the caller.
+    """
+
+    def __init__(self, env: Optional[gym.Env], learning_rate: Union[float, Callable] = 1e-3,
+                 buffer_size: int = 1_000_000, learning_starts: int = 100,
+                 batch_size: int = 256, tau: float = 0.005, gamma: float = 0.99,
+                 policy_delay: int = 2, target_policy_noise: float = 0.2,
+                 target_noise_clip: float = 0.5,
+                 action_noise: Union[None, float, NormalActionNoise] = None,
+                 net_arch: Union[Sequence[int], dict] = (400, 300), seed: Optional[int] = None,
+                 device: str = 'cpu', observation_space: Optional[gym.spaces.Box] = None,
+                 action_space: Optional[gym.spaces.Box] = None):
+        if env is not None:
+            observation_space, action_space = env.observation_space, env.action_space
+        if observation_space is None or action_space is None:
+            raise ValueError('TD3 needs an env (or observation_space and action_space)')
+        self.observation_space = _check_box(observation_space, 'observation')
+        self.action_space = _check_box(action_space, 'action')
+        self.env = env
+        self.learning_rate = learning_rate
+        self.buffer_size = int(buffer_size)
+        self.learning_starts = int(learning_starts)
+        self.batch_size = int(batch_size)
+        self.tau = float(tau)
+        self.gamma = float(gamma)
+        self.policy_delay = int(policy_delay)
+        self.target_policy_noise = float(target_policy_noise)
+        self.target_noise_clip = float(target_noise_clip)
+        if isinstance(action_noise, (int, float)):
+            action_noise = NormalActionNoise(np.zeros(self.act_dim), np.full(self.act_dim,
+                                                                           action_noise))
+        self.action_noise = action_noise
+        if isinstance(net_arch, dict):
+            self.net_arch = {'pi': list(net_arch['pi']), 'qf': list(net_arch['qf'])}
+        else:
+            self.net_arch = list(net_arch)
+        self.seed = int(seed) if seed is not None else int(np.random.SeedSequence().entropy
+                                                           % 2**31)
+        self.device = torch.device(device)
+
+        self.rng = np.random.default_rng(self.seed)
+        self.torch_rng = torch.Generator(device=self.device).manual_seed(self.seed)
+        pi_arch = self.net_arch['pi'] if isinstance(self.net_arch, dict) else self.net_arch
+        qf_arch = self.net_arch['qf'] if isinstance(self.net_arch, dict) else self.net_arch
+        # Seed the weight initialisation without touching the caller's global torch RNG.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            self.actor = Actor(self.obs_dim, self.act_dim, pi_arch).to(self.device)
+            self.critic = TwinCritic(self.obs_dim, self.act_dim, qf_arch).to(self.device)
+        self.actor_target = Actor(self.obs_dim, self.act_dim, pi_arch).to(self.device)
+        self.critic_target = TwinCritic(self.obs_dim, self.act_dim, qf_arch).to(self.device)
+        self.actor_target.load_state_dict(self.actor.state_dict())
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        for p in (*self.actor_target.parameters(), *self.critic_target.parameters()):
+            p.requires_grad_(False)
+        lr = self._current_lr(1.0)
+        fused = self.device.type in ('cpu', 'cuda')
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=lr, fused=fused)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=fused)
+        self._online = [*self.actor.parameters(), *self.critic.parameters()]
+        self._target = [*self.actor_target.parameters(), *self.critic_target.parameters()]
+        self.replay_buffer = ReplayBuffer(self.buffer_size, self.obs_dim, self.act_dim)
+        self._low = self.action_space.low.astype(np.float32)
+        self._high = self.action_space.high.astype(np.float32)
+
+        self.num_timesteps = 0
+        self.n_updates = 0
+        self.n_episodes = 0
+        #: (return, length, is_success or None) of the last 100 episodes.
+        self.ep_info_buffer = collections.deque(maxlen=100)
+        self._last_obs = None
+        self._ep_return = 0.0
+        self._ep_length = 0
+        self._total = 0
+        self._pending_reset_seed = self.seed
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def obs_dim(self) -> int:
+        return int(self.observation_space.shape[0])
+
+    @property
+    def act_dim(self) -> int:
+        return int(self.action_space.shape[0])
+
+    def _current_lr(self, progress_remaining: float) -> float:
+        if callable(self.learning_rate):
+            return float(self.learning_rate(progress_remaining))
+        return float(self.learning_rate)
+
+    def scale_action(self, action: np.ndarray) -> np.ndarray:
+        """Map an action in [-1, 1] to the env's Box [low, high]."""
+        return self._low + 0.5 * (action + 1.0) * (self._high - self._low)
+
+    def unscale_action(self, action: np.ndarray) -> np.ndarray:
+        """Map an env action in [low, high] back to [-1, 1]."""
+        return 2.0 * (action - self._low) / (self._high - self._low) - 1.0
+
+    def set_env(self, env: gym.Env):
+        """Train on ``env`` from now on (same spaces); the next :meth:`learn` resets it."""
+        if env.observation_space.shape != self.observation_space.shape or \
+                env.action_space.shape != self.action_space.shape:
+            raise ValueError('set_env: the new env has different observation/action shapes')
+        self.env = env
+        self._last_obs = None
+
+    # ------------------------------------------------------------------ acting
+    def predict(self, obs, deterministic: bool = True):
+        """``(action, None)``: the policy's action for ``obs`` (one or a batch) in env units.
+
+        ``deterministic=False`` adds the exploration noise. Runs without autograd.
+        """
+        obs = np.asarray(obs, dtype=np.float32)
+        single = obs.ndim == 1
+        with torch.no_grad():
+            a = self.actor(torch.as_tensor(obs.reshape(-1, self.obs_dim), device=self.device))
+            a = a.cpu().numpy()
+        if not deterministic and self.action_noise is not None:
+            a = np.clip(a + np.stack([self.action_noise.sample(self.rng) for _ in a]), -1, 1)
+        a = self.scale_action(a)
+        return (a[0] if single else a), None
+
+    def _explore(self, obs: np.ndarray) -> np.ndarray:
+        """Action in [-1, 1]: uniform before ``learning_starts``, else actor plus noise."""
+        if self.num_timesteps < self.learning_starts:
+            return self.rng.uniform(-1.0, 1.0, self.act_dim).astype(np.float32)
+        with torch.no_grad():
+            a = self.actor(torch.as_tensor(obs, device=self.device).unsqueeze(0))[0]
+            a = a.cpu().numpy()
+        if self.action_noise is not None:
+            a = np.clip(a + self.action_noise.sample(self.rng), -1.0, 1.0)
+        return a
+
+    # ------------------------------------------------------------------ learning
+    def _train_step(self):
+        """One TD3 update from a replay batch (the three tricks are commented inline)."""
+        obs, act, rew, next_obs, term = self.replay_buffer.sample(self.batch_size, self.rng)
+        if self.device.type != 'cpu':
+            obs, act, rew, next_obs, term = (t.to(self.device, non_blocking=True)
+                                             for t in (obs, act, rew, next_obs, term))
+        with torch.no_grad():
+            # Target policy smoothing: clipped Gaussian noise around the target action.
+            noise = torch.randn(act.shape, generator=self.torch_rng, device=self.device)
+            noise = noise.mul_(self.target_policy_noise).clamp_(-self.target_noise_clip,
+                                                                 self.target_noise_clip)
+            next_act = (self.actor_target(next_obs) + noise).clamp_(-1.0, 1.0)
+            # Clipped double Q: the smaller of the two target critics.
+            next_q1, next_q2 = self.critic_target(next_obs, next_act)
+            target_q = rew + self.gamma * (1.0 - term) * torch.minimum(next_q1, next_q2)
+        q1, q2 = self.critic(obs, act)
+        # Sum of the two critics' mean squared errors.
+        critic_loss = (q1 - target_q).square().mean() + (q2 - target_q).square().mean()
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_optimizer.step()
+        self.n_updates += 1
+
+        # Delayed policy update: actor and targets move once per policy_delay critic steps.
+        if self.n_updates % self.policy_delay == 0:
+            actor_loss = -self.critic.q1(obs, self.actor(obs), detach=True).mean()
+            self.actor_optimizer.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_optimizer.step()
+            with torch.no_grad():
+                # Polyak averaging: target <- (1 - tau) target + tau online, one fused call.
+                torch._foreach_lerp_(self._target, self._online, self.tau)
+
+    def learn(self, total_timesteps: int, callback: Optional[Callable] = None,
+              progress_bar: bool = True, reset_num_timesteps: bool = True,
+              checkpoint_path: Optional[str] = None, checkpoint_freq: int = 0,
+              checkpoint_replay_buffer: bool = True):
+        """Train until ``num_timesteps`` reaches ``total_timesteps`` (env steps).
+
+        With ``reset_num_timesteps=False`` (a resumed run or a curriculum stage) the count
+        continues and ``total_timesteps`` is the absolute target. ``callback(model)`` is
+        called after every env step; returning False stops training. Every
+        ``checkpoint_freq`` steps the model, optimisers, RNG states and (unless
+        ``checkpoint_replay_buffer`` is False) the replay buffer go to ``checkpoint_path``;
+        ``TD3.load(checkpoint_path, env)`` and ``learn(..., reset_num_timesteps=False)``
+        resume from it. Returns self.
+        """
+        if self.env is None:
+            raise ValueError('learn() needs an env: pass one to TD3(...) or set_env()')
+        if reset_num_timesteps and self.num_timesteps:
+            self.num_timesteps = 0
+            self._last_obs = None
+        self._total = int(total_timesteps)
+        bar = None
+        if progress_bar:
+            from tqdm import tqdm
+            bar = tqdm(total=self._total, initial=self.num_timesteps, unit='step',
+                       mininterval=1.0, dynamic_ncols=True)
+        if self._last_obs is None:
+            self._last_obs, _ = self.env.reset(seed=self._pending_reset_seed)
+            self._pending_reset_seed = None
+            self._ep_return, self._ep_length = 0.0, 0
+        env, buf, obs = self.env, self.replay_buffer, np.asarray(self._last_obs, np.float32)
+        since_bar, since_lr = 0, 0
+        try:
+            while self.num_timesteps < self._total:
+                action = self._explore(obs)
+                next_obs, reward, terminated, truncated, info = env.step(self.scale_action(action))
+                next_obs = np.asarray(next_obs, dtype=np.float32)
+                buf.add(obs, next_obs, action, reward, terminated)
+                self.num_timesteps += 1
+                self._ep_return += float(reward)
+                self._ep_length += 1
+                if terminated or truncated:
+                    self.ep_info_buffer.append(
+                        (self._ep_return, self._ep_length, info.get('is_success')))
+                    self.n_episodes += 1
+                    self._ep_return, self._ep_length = 0.0, 0
+                    next_obs, _ = env.reset()
+                    next_obs = np.asarray(next_obs, dtype=np.float32)
+                    if bar is not None:
+                        bar.set_postfix(mean_return=f'{self.mean_return():.1f}',
+                                        episodes=self.n_episodes, refresh=False)
+                obs = next_obs
+                self._last_obs = obs
+                if self.num_timesteps > self.learning_starts:
+                    if callable(self.learning_rate):
+                        since_lr += 1
+                        if since_lr >= 100:
+                            since_lr = 0
+                            self._set_lr(self._current_lr(
+                                1.0 - self.num_timesteps / max(self._total, 1)))
+                    self._train_step()
+                if bar is not None:
+                    since_bar += 1
+                    if since_bar >= 200:
+                        bar.update(since_bar)
+                        since_bar = 0
+                if checkpoint_path and checkpoint_freq and \
+                        self.num_timesteps % checkpoint_freq == 0:
+                    self.save(checkpoint_path, replay_buffer=checkpoint_replay_buffer)
+                if callback is not None and callback(self) is False:
+                    break
+        finally:
+            if bar is not None:
+                bar.update(since_bar)
+                bar.close()
+        return self
+
+    def _set_lr(self, lr: float):
+        for opt in (self.actor_optimizer, self.critic_optimizer):
+            for group in opt.param_groups:
+                group['lr'] = lr
+
+    def mean_return(self) -> float:
+        """Mean return of the last (up to) 100 training episodes; NaN before the first."""
+        if not self.ep_info_buffer:
+            return math.nan
+        return float(np.mean([r for r, _, _ in self.ep_info_buffer]))
+
+    # ------------------------------------------------------------------ persistence
+    def hyperparameters(self) -> dict:
+        """The constructor arguments (without env) as plain Python values."""
+        noise = None
+        if self.action_noise is not None:
+            noise = {'mean': self.action_noise.mean.tolist(),
+                     'sigma': self.action_noise.sigma.tolist()}
+        lr = self.learning_rate if not callable(self.learning_rate) else self._current_lr(1.0)
+        return {'learning_rate': float(lr), 'buffer_size': self.buffer_size,
+                'learning_starts': self.learning_starts, 'batch_size': self.batch_size,
+                'tau': self.tau, 'gamma': self.gamma, 'policy_delay': self.policy_delay,
+                'target_policy_noise': self.target_policy_noise,
+                'target_noise_clip': self.target_noise_clip, 'action_noise': noise,
+                'net_arch': self.net_arch, 'seed': self.seed}
+
+    def save(self, path: str, replay_buffer: bool = False, training_state: bool = True,
+             metadata: Optional[dict] = None):
+        """Write the model to ``path`` atomically (temporary file in the same folder, rename).
+
+        Always: weights of the actor, hyperparameters, observation and action spaces,
+        ``metadata`` (free-form dict of plain values). With ``training_state`` also the
+        critics, targets, optimisers, counters and RNG states (needed to keep training);
+        with ``replay_buffer`` also the stored transitions (a checkpoint to resume from).
+        """
+        state = {'format': FORMAT, 'version': FORMAT_VERSION,
+                 'hyperparameters': self.hyperparameters(),
+                 'observation_space': _space_to_dict(self.observation_space),
+                 'action_space': _space_to_dict(self.action_space),
+                 'actor': self.actor.state_dict(), 'metadata': dict(metadata or {}),
+                 'num_timesteps': self.num_timesteps}
+        if training_state:
+            state.update({
+                'critic': self.critic.state_dict(),
+                'actor_target': self.actor_target.state_dict(),
+                'critic_target': self.critic_target.state_dict(),
+                'actor_optimizer': self.actor_optimizer.state_dict(),
+                'critic_optimizer': self.critic_optimizer.state_dict(),
+                'n_updates': self.n_updates, 'n_episodes': self.n_episodes,
+                'ep_info_buffer': list(self.ep_info_buffer),
+                'rng': self.rng.bit_generator.state,
+                'torch_rng': self.torch_rng.get_state(),
+            })
+        if replay_buffer:
+            state['replay_buffer'] = self.replay_buffer.state_dict()
+        folder = os.path.dirname(os.path.abspath(path))
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix='.' + os.path.basename(path) + '.', dir=folder)
+        try:
+            with os.fdopen(fd, 'wb') as f:
+                torch.save(state, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path: str, env: Optional[gym.Env] = None, device: str = 'cpu',
+             replay_buffer: bool = True) -> 'TD3':
+        """Load a model written by :meth:`save`; raises :class:`ModelLoadError` if it can't.
+
+        With ``env`` (matching spaces) the model can keep training; the replay buffer is
+        restored when the file has one and ``replay_buffer`` is True.
+        """
+        state = read_model_file(path)
+        hp = dict(state['hyperparameters'])
+        noise = hp.pop('action_noise')
+        if noise is not None:
+            noise = NormalActionNoise(noise['mean'], noise['sigma'])
+        obs_space = _space_from_dict(state['observation_space'])
+        act_space = _space_from_dict(state['action_space'])
+        if env is not None and (env.observation_space.shape != obs_space.shape
+                                or env.action_space.shape != act_space.shape):
+            raise ModelLoadError(f'{path}: the model was trained for observations '
+                                 f'{obs_space.shape} and actions {act_space.shape}, the env '
+                                 f'has {env.observation_space.shape} and '
+                                 f'{env.action_space.shape}')
+        if 'replay_buffer' not in state or not replay_buffer or env is None:
+            hp['buffer_size'] = hp['buffer_size'] if env is not None else 1
+        model = cls(env, action_noise=noise, device=device, observation_space=obs_space,
+                    action_space=act_space, **hp)
+        try:
+            model.actor.load_state_dict(state['actor'])
+            model.actor_target.load_state_dict(state.get('actor_target', state['actor']))
+            if 'critic' in state:
+                model.critic.load_state_dict(state['critic'])
+                model.critic_target.load_state_dict(state['critic_target'])
+                model.actor_optimizer.load_state_dict(state['actor_optimizer'])
+                model.critic_optimizer.load_state_dict(state['critic_optimizer'])
+                model.n_updates = int(state['n_updates'])
+                model.n_episodes = int(state['n_episodes'])
+                model.ep_info_buffer.extend(tuple(e) for e in state['ep_info_buffer'])
+                model.rng.bit_generator.state = state['rng']
+                model.torch_rng.set_state(state['torch_rng'])
+            if 'replay_buffer' in state and replay_buffer and env is not None:
+                model.replay_buffer.load_state_dict(state['replay_buffer'])
+        except (RuntimeError, KeyError, ValueError, TypeError) as exc:
+            raise ModelLoadError(f'{path}: the model file does not match its own '
+                                 f'hyperparameters ({exc})') from exc
+        model.num_timesteps = int(state['num_timesteps'])
+        # A resumed run starts a fresh episode, seeded from where it stopped.
+        model._pending_reset_seed = model.seed + model.num_timesteps
+        model.metadata = dict(state.get('metadata', {}))
+        return model
+
+
+def read_model_file(path: str) -> dict:
+    """The raw dict of a file written by :meth:`TD3.save`; :class:`ModelLoadError` otherwise."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ModelLoadError(f'model file {path!r} does not exist')
+    try:
+        state = torch.load(path, map_location='cpu', weights_only=True)
+    except Exception as exc:  # truncated zip, not a torch file, pickled code, ...
+        raise ModelLoadError(f'model file {path!r} is corrupt or not a torch file: '
+                             f'{type(exc).__name__}: {exc}') from exc
+    if not isinstance(state, dict) or state.get('format') != FORMAT:
+        raise ModelLoadError(f'model file {path!r} is not an {FORMAT} model')
+    if state.get('version') != FORMAT_VERSION:
+        raise ModelLoadError(f"model file {path!r} has format version {state.get('version')},"
+                             f' this code reads version {FORMAT_VERSION}')
+    missing = {'hyperparameters', 'observation_space', 'action_space', 'actor',
+               'num_timesteps'} - set(state)
+    if missing:
+        raise ModelLoadError(f'model file {path!r} lacks {sorted(missing)}')
+    return state
+
+
+def evaluate_policy(model, env: gym.Env, n_eval_episodes: int = 10, seed: int = 0,
+                    deterministic: bool = True) -> dict:
+    """Run ``n_eval_episodes`` episodes, episode i reset with seed ``seed + i``.
+
+    Returns mean/std return, mean length, success rate (from ``info['is_success']``, NaN
+    when the env does not report it) and the per-episode lists.
+    """
+    returns, lengths, successes = [], [], []
+    t0 = time.perf_counter()
+    for i in range(n_eval_episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done, ret, n, info = False, 0.0, 0, {}
+        while not done:
+            action, _ = model.predict(obs, deterministic=deterministic)
+            obs, reward, terminated, truncated, info = env.step(action)
+            ret += float(reward)
+            n += 1
+            done = terminated or truncated
+        returns.append(ret)
+        lengths.append(n)
+        successes.append(info.get('is_success'))
+    known = [bool(s) for s in successes if s is not None]
+    return {'mean_return': float(np.mean(returns)), 'std_return': float(np.std(returns)),
+            'mean_length': float(np.mean(lengths)),
+            'success_rate': float(np.mean(known)) if known else math.nan,
+            'returns': returns, 'lengths': lengths, 'successes': successes,
+            'wall_s': time.perf_counter() - t0}
