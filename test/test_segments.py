@@ -85,3 +85,17 @@ def test_single_blocked_cell_found_inside_long_free_box():
     p = np.array([through - d, through - d + [0.07, 0.0]])
     q = np.array([through + d, through + d + [0.07, 0.0]])
     assert grid.segments_free(p, q).tolist() == [False, True]
+
+
+def test_inflation_with_allow_unknown_blocks_unknown_cells_near_obstacles():
+    """With allow_unknown, an unknown cell next to a wall must not be a way past it."""
+    data = np.full((11, 11), -1, np.int8)
+    data[5, :] = 100
+    data[8:, :] = 0
+    grid = OccupancyGrid(data, 0.1, (0.0, 0.0, 0.0))
+    allowed = grid.inflate(0.2, allow_unknown=True)
+    assert (allowed.data[3:8, :] == 100).all()  # rows 3..7: within 2 cells of row 5
+    assert (allowed.data[:3, :] == -1).all() and (allowed.data[8:, :] == 0).all()
+    strict = grid.inflate(0.2)  # unknown blocks: rows 8, 9 are within 2 cells of row 7
+    assert (strict.data[:5, :] == -1).all() and (strict.data[6:8, :] == -1).all()
+    assert (strict.data[8:10, :] == 100).all() and (strict.data[10, :] == 0).all()

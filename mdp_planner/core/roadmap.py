@@ -3,14 +3,20 @@
 A :class:`Roadmap` is an undirected graph of collision-free milestones in the map frame
 (metres) joined by straight, collision-free edges. :func:`build_prm` samples milestones in
 the free space of the grid inflated by the robot radius, joins each to its k nearest
-neighbours (scipy cKDTree) and checks every candidate edge in one batched pass with
-:meth:`OccupancyGrid.segments_free`, which is exact at grid resolution.
+neighbours (scipy cKDTree; or the PRM* count of Karaman & Frazzoli 2011) and checks every
+candidate edge in one batched pass with :meth:`OccupancyGrid.segments_free`, which is
+exact at grid resolution. Narrow passages (doors) get extra milestones from a
+narrow-passage sampler, and those milestones look at more neighbours.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import math
+import os
+import tempfile
 
 import numpy as np
 from scipy import sparse
@@ -22,20 +28,34 @@ from mdp_planner.core.occupancy import OccupancyGrid
 logger = logging.getLogger(__name__)
 
 CONNECTIONS = ('knn', 'prm_star')
-SAMPLERS = ('uniform',)
+SAMPLERS = ('uniform', 'gaussian', 'bridge', 'passage')
+NARROW_FRACTION = 0.2  # share of the milestones a narrow-passage sampler places
+PASSAGE_WIDTH = 1.0  # [m] free width (after inflation) at or below which space is narrow
+NARROW_K_FACTOR = 2  # narrow-passage milestones try this many times k neighbours
+SAMPLER_ROUNDS = 20  # batches a rejection sampler (gaussian, bridge) may draw
+CACHE_VERSION = 1  # bump when build_prm changes what it builds for the same parameters
+
+
+def default_cache_dir() -> str:
+    """Roadmap cache directory: ``$XDG_CACHE_HOME/mdp_planner/roadmaps`` (~/.cache/...)."""
+    base = os.environ.get('XDG_CACHE_HOME') or os.path.join(os.path.expanduser('~'), '.cache')
+    return os.path.join(base, 'mdp_planner', 'roadmaps')
 
 
 class Roadmap:
     """An undirected roadmap: milestones (N, 2) [m, map frame], edges (E, 2), lengths (E,) [m].
 
-    ``edges`` rows are ``(i, j)`` with ``i < j``, unique, sorted lexicographically;
-    ``lengths[e]`` is the Euclidean length of edge ``e`` [m].
+    ``edges`` rows are ``(i, j)`` with ``i < j``, no duplicates, no self loops (sorted
+    lexicographically when made by :meth:`from_graph` or :func:`build_prm`);
+    ``lengths[e]`` is the Euclidean length of edge ``e`` [m]. ``meta`` holds the
+    parameters it was built with (a dict, saved with the roadmap).
     """
 
-    def __init__(self, nodes, edges, lengths):
+    def __init__(self, nodes, edges, lengths, meta=None):
         self.nodes = np.ascontiguousarray(nodes, dtype=np.float64).reshape(-1, 2)
         self.edges = np.ascontiguousarray(edges, dtype=np.int64).reshape(-1, 2)
         self.lengths = np.ascontiguousarray(lengths, dtype=np.float64).reshape(-1)
+        self.meta = dict(meta or {})
         if len(self.lengths) != len(self.edges):
             raise ValueError(f'{len(self.edges)} edges but {len(self.lengths)} lengths')
         self._csr = None
@@ -43,20 +63,20 @@ class Roadmap:
 
     # ------------------------------------------------------------------ building
     @classmethod
-    def from_graph(cls, nodes, edges) -> 'Roadmap':
+    def from_graph(cls, nodes, edges, meta=None) -> 'Roadmap':
         """Roadmap from milestones (N, 2) [m] and any list of index pairs.
 
         Pairs are made ``i < j``, self loops and duplicates are dropped, lengths computed.
+        Raises ValueError for an index outside ``0..N-1``.
         """
         nodes = np.ascontiguousarray(nodes, dtype=np.float64).reshape(-1, 2)
         edges = _normalise_edges(np.asarray(edges, dtype=np.int64).reshape(-1, 2), len(nodes))
-        lengths = np.linalg.norm(nodes[edges[:, 1]] - nodes[edges[:, 0]], axis=1)
-        return cls(nodes, edges, lengths)
+        return cls(nodes, edges, _edge_lengths(nodes, edges), meta)
 
     @classmethod
-    def empty(cls) -> 'Roadmap':
+    def empty(cls, meta=None) -> 'Roadmap':
         """A roadmap with no milestones."""
-        return cls(np.zeros((0, 2)), np.zeros((0, 2), np.int64), np.zeros(0))
+        return cls(np.zeros((0, 2)), np.zeros((0, 2), np.int64), np.zeros(0), meta)
 
     # ------------------------------------------------------------------ graph views
     @property
@@ -70,13 +90,18 @@ class Roadmap:
         return len(self.edges)
 
     def csr(self) -> sparse.csr_matrix:
-        """Symmetric (N, N) sparse adjacency, weight = edge length [m]; cached."""
+        """Symmetric (N, N) sparse adjacency, weight = edge length [m]; cached.
+
+        A zero-length edge (two coincident milestones) is stored as 1e-12 m so that it
+        stays an edge for scipy's graph routines.
+        """
         if self._csr is None:
             n = self.n_nodes
             i, j = self.edges[:, 0], self.edges[:, 1]
+            w = np.maximum(self.lengths, 1e-12)
             self._csr = sparse.csr_matrix(
-                (np.concatenate([self.lengths, self.lengths]),
-                 (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n))
+                (np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
+                shape=(n, n))
         return self._csr
 
     def components(self) -> np.ndarray:
@@ -106,8 +131,9 @@ class Roadmap:
             The grid the roadmap was built on, *already inflated* by the robot radius.
         k : int
             Each point is joined to up to ``k`` nearest milestones it can see (straight
-            segment free in ``grid``). Candidates are tried nearest first, in growing
-            rounds, so a point behind a wall still finds the nodes it does see.
+            segment free in ``grid``). Candidates are tried nearest first in growing
+            rounds (4k, 16k, ... nearest), so a point behind a corner still finds the
+            milestones it does see.
         allow_unknown : bool
             Unknown cells count as free.
 
@@ -115,7 +141,8 @@ class Roadmap:
         -------
         (Roadmap, (M,) int64)
             A new roadmap with the points appended as milestones ``N..N+M-1`` and their
-            ids. A point that sees no milestone (or is itself not free) gets no edge.
+            ids. A point that sees no milestone (or is itself not free) gets no edge, so
+            it is a component of its own. The query points are not joined to each other.
 
         """
         k = _check_int('k', k)
@@ -127,32 +154,30 @@ class Roadmap:
             new_edges = self._visible_edges(pts, ids, grid, k, allow_unknown)
         nodes = np.concatenate([self.nodes, pts])
         edges = np.concatenate([self.edges, new_edges])
-        lengths = np.concatenate(
-            [self.lengths, np.linalg.norm(nodes[new_edges[:, 1]] - nodes[new_edges[:, 0]],
-                                          axis=1)])
-        return Roadmap(nodes, edges, lengths), ids
+        lengths = np.concatenate([self.lengths, _edge_lengths(nodes, new_edges)])
+        return Roadmap(nodes, edges, lengths, self.meta), ids
 
     def _visible_edges(self, pts, ids, grid, k, allow_unknown):
         tree = cKDTree(self.nodes)
-        ok_pts = np.isfinite(pts).all(axis=1) & grid.is_free(pts, allow_unknown)
+        with np.errstate(invalid='ignore'):
+            want = grid.is_free(pts, allow_unknown)
         found = np.zeros(len(pts), dtype=np.int64)
         chosen = []
         tried = 0
-        # Rounds of 4k, 16k, ... nearest candidates until every point has k visible nodes.
         budget = 4 * k
-        while True:
-            want = ok_pts & (found < k)
-            if not want.any() or tried >= self.n_nodes:
+        while tried < self.n_nodes:
+            rows = np.flatnonzero(want & (found < k))
+            if len(rows) == 0:
                 break
             q = min(budget, self.n_nodes)
-            rows = np.flatnonzero(want)
             _, nbr = tree.query(pts[rows], k=q)
             nbr = nbr.reshape(len(rows), q)[:, tried:]
             r = np.repeat(rows, nbr.shape[1])
             c = nbr.ravel()
             free = grid.segments_free(pts[r], self.nodes[c], allow_unknown)
             r, c = r[free], c[free]
-            # Keep, per point, the nearest (k - found) visible ones of this round.
+            # r is sorted and each row's candidates are nearest first: keep the first
+            # (k - found) visible ones of every row.
             rank = np.arange(len(r)) - np.searchsorted(r, r)
             keep = rank < (k - found[r])
             chosen.append(np.stack([c[keep], ids[r[keep]]], axis=1))
@@ -165,9 +190,10 @@ class Roadmap:
 
     # ------------------------------------------------------------------ files
     def save(self, path) -> None:
-        """Write the roadmap to an ``.npz`` file (arrays ``nodes``, ``edges``, ``lengths``)."""
+        """Write the roadmap to ``path`` as ``.npz``: nodes, edges, lengths and meta (JSON)."""
         with open(path, 'wb') as f:
-            np.savez(f, nodes=self.nodes, edges=self.edges, lengths=self.lengths)
+            np.savez(f, nodes=self.nodes, edges=self.edges, lengths=self.lengths,
+                     meta=np.array(json.dumps(self.meta)))
 
     @classmethod
     def load(cls, path) -> 'Roadmap':
@@ -175,28 +201,328 @@ class Roadmap:
         try:
             with np.load(path, allow_pickle=False) as data:
                 nodes, edges, lengths = data['nodes'], data['edges'], data['lengths']
+                meta = json.loads(str(data['meta'])) if 'meta' in data else {}
         except KeyError as exc:
             raise ValueError(f'roadmap file {path} lacks array {exc}') from exc
-        if nodes.ndim != 2 or nodes.shape[1] != 2 or edges.ndim != 2 or edges.shape[1] != 2:
-            raise ValueError(f'roadmap file {path} has bad shapes {nodes.shape}, {edges.shape}')
+        except (OSError, EOFError, json.JSONDecodeError) as exc:
+            raise ValueError(f'roadmap file {path} is not a readable .npz: {exc}') from exc
+        if (nodes.ndim != 2 or nodes.shape[1] != 2 or edges.ndim != 2 or edges.shape[1] != 2
+                or lengths.shape != (len(edges),)):
+            raise ValueError(f'roadmap file {path} has bad shapes '
+                             f'{nodes.shape}, {edges.shape}, {lengths.shape}')
         if len(edges) and (edges.min() < 0 or edges.max() >= len(nodes)):
             raise ValueError(f'roadmap file {path} has an edge to a missing node')
-        return cls(nodes, edges, lengths)
+        return cls(nodes, edges, lengths, meta)
 
     def __repr__(self):
         return f'Roadmap(nodes={self.n_nodes}, edges={self.n_edges})'
 
 
-def _normalise_edges(edges: np.ndarray, n: int) -> np.ndarray:
-    if len(edges) and (edges.min() < 0 or edges.max() >= n):
+# ---------------------------------------------------------------------- build
+def prm_star_k(n: int, dim: int = 2) -> int:
+    """PRM* neighbour count k(n) = ceil(e (1 + 1/d) ln n) (Karaman & Frazzoli 2011)."""
+    return max(1, int(math.ceil(math.e * (1.0 + 1.0 / dim) * math.log(max(n, 2)))))
+
+
+def build_prm(grid: OccupancyGrid, n_samples: int, k: int = 10, robot_radius: float = 0.2,
+              seed: int = 0, connection: str = 'knn', sampler: str = 'passage',
+              max_edge_length: float = math.inf, allow_unknown: bool = False,
+              narrow_fraction: float = NARROW_FRACTION, passage_width: float = PASSAGE_WIDTH,
+              cache: bool = False, cache_dir=None) -> Roadmap:
+    """Build a PRM on the raw ``grid``, inflated here by ``robot_radius``.
+
+    Parameters
+    ----------
+    grid : OccupancyGrid
+        The raw map (not inflated).
+    n_samples : int
+        Milestones, >= 1. Every milestone lies in a free cell of the inflated grid.
+    k : int
+        Neighbours per milestone for ``connection='knn'``, >= 1.
+    robot_radius : float
+        Inflation radius [m], >= 0.
+    seed : int
+        Seed of every random choice: same seed, same roadmap.
+    connection : str
+        ``'knn'`` (k nearest, Kavraki et al. 1996) or ``'prm_star'``
+        (k = ceil(e (1 + 1/2) ln n), Karaman & Frazzoli 2011; ``k`` is then ignored).
+    sampler : str
+        ``'uniform'`` over the free area; or ``'passage'`` (the bridge test of every free
+        cell, exact on the grid: a cell whose free run along its row or column is at
+        most ``passage_width`` is narrow; one random narrow cell per block of
+        ``passage_width / 4``), ``'bridge'`` (random bridge test, Hsu et al. 2003) or
+        ``'gaussian'`` (Boor et al. 1999), which place ``narrow_fraction`` of the
+        milestones in narrow space and the rest uniformly. Narrow-space milestones try
+        ``NARROW_K_FACTOR * k`` neighbours, since they see along the passage only.
+    max_edge_length : float
+        Longest edge [m], > 0 (``inf``: no limit).
+    allow_unknown : bool
+        Unknown cells count as free (for sampling and for edges).
+    narrow_fraction : float
+        Share of milestones from the narrow-passage sampler, in [0, 1].
+    passage_width : float
+        [m] > 0: free width (after inflation) at or below which space is narrow; also
+        the length scale of the bridge and gaussian samplers.
+    cache : bool
+        Reuse / store the roadmap in ``cache_dir`` keyed by the map's content hash and
+        every parameter above.
+    cache_dir : str or None
+        Cache directory; None means :func:`default_cache_dir`.
+
+    Returns
+    -------
+    Roadmap
+        Empty (with a logged warning) when the inflated map has no free cell.
+
+    """
+    params = _check_params(grid, n_samples, k, robot_radius, seed, connection, sampler,
+                           max_edge_length, allow_unknown, narrow_fraction, passage_width)
+    path = None
+    if cache:
+        key = json.dumps({'map': grid.content_hash(), 'version': CACHE_VERSION, **params},
+                         sort_keys=True)
+        path = os.path.join(cache_dir or default_cache_dir(),
+                            f'prm_{hashlib.sha1(key.encode()).hexdigest()}.npz')
+        if os.path.isfile(path):
+            try:
+                roadmap = Roadmap.load(path)
+                if roadmap.meta == params:
+                    return roadmap
+            except ValueError as exc:
+                logger.warning('ignoring unreadable roadmap cache %s: %s', path, exc)
+    roadmap = _build(grid, params)
+    if path is not None:
+        _store(roadmap, path)
+    return roadmap
+
+
+def _build(grid, params):
+    n = params['n_samples']
+    allow_unknown = params['allow_unknown']
+    inflated = grid.inflate(params['robot_radius'], allow_unknown)
+    blocked = inflated.blocked(allow_unknown)
+    if blocked.all():
+        logger.warning('map has no free cell once inflated by %.3f m: empty roadmap',
+                       params['robot_radius'])
+        return Roadmap.empty(params)
+    rng = np.random.default_rng(params['seed'])
+    sampler = params['sampler']
+    width = params['passage_width'] / grid.resolution  # [cells]
+    narrow = np.zeros((0, 2))
+    if sampler != 'uniform':
+        n_narrow = int(round(params['narrow_fraction'] * n))
+        narrow = NARROW_SAMPLERS[sampler](blocked, n_narrow, width, rng)
+    cells = np.concatenate([_uniform_free(blocked, n - len(narrow), rng), narrow])
+    nodes = inflated.cell_to_world(cells - 0.5)
+    k = prm_star_k(n) if params['connection'] == 'prm_star' else params['k']
+    narrow_ids = np.arange(n - len(narrow), n)
+    edges = _candidate_edges(nodes, k, params['max_edge_length'], narrow_ids,
+                             NARROW_K_FACTOR * k)
+    ok = inflated.segments_free(nodes[edges[:, 0]], nodes[edges[:, 1]], allow_unknown)
+    edges = edges[ok]
+    return Roadmap(nodes, edges, _edge_lengths(nodes, edges), params)
+
+
+def _store(roadmap, path):
+    """Write atomically (temporary file + rename) so a reader never sees half a file."""
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix='.npz.tmp', dir=os.path.dirname(path))
+        os.close(fd)
+        roadmap.save(tmp)
+        os.replace(tmp, path)
+    except OSError as exc:
+        logger.warning('cannot write roadmap cache %s: %s', path, exc)
+
+
+# ---------------------------------------------------------------------- samplers
+# Samplers work in continuous cell coordinates (col, row) of the inflated grid.
+def _uniform(free_cells, width, n, rng):
+    """Draw n points uniformly over the given cells: a random cell, a random point in it."""
+    return _offsets(free_cells[rng.integers(0, len(free_cells), n)], width, rng)
+
+
+def _uniform_free(blocked, n, rng):
+    """Draw n points uniformly over the free cells of ``blocked`` (which has one or more).
+
+    Rejection from the whole grid costs O(n / free share), not O(cells); a grid that is
+    mostly blocked lists its free cells instead.
+    """
+    h, w = blocked.shape
+    share = 1.0 - np.count_nonzero(blocked) / blocked.size
+    if share < 0.05:
+        return _uniform(np.flatnonzero(~blocked.ravel()), w, n, rng)
+    got, total = [], 0
+    flat = blocked.ravel()
+    while total < n:
+        cell = rng.integers(0, blocked.size, int(1.1 * (n - total) / share) + 64)
+        cell = cell[~flat[cell]][:n - total]
+        got.append(cell)
+        total += len(cell)
+    return _offsets(np.concatenate(got), w, rng)
+
+
+def _offsets(cells, w, rng):
+    """Uniform random points (continuous cell coordinates) inside the given flat cells."""
+    return np.stack([cells % w, cells // w], axis=1) + rng.random((len(cells), 2))
+
+
+def _lookup(blocked, c):
+    """(blocked, inside) per continuous cell point c (M, 2)."""
+    h, w = blocked.shape
+    col = np.floor(c[:, 0]).astype(np.int64)
+    row = np.floor(c[:, 1]).astype(np.int64)
+    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    out = np.zeros(len(c), dtype=bool)
+    out[inside] = blocked[row[inside], col[inside]]
+    return out, inside
+
+
+def _rejection(draw, n, rng):
+    """Collect n accepted points from ``draw(m, rng)`` batches (at most SAMPLER_ROUNDS)."""
+    got, total = [], 0
+    for _ in range(SAMPLER_ROUNDS):
+        if total >= n:
+            break
+        pts = draw(max(4096, 8 * (n - total)), rng)
+        got.append(pts)
+        total += len(pts)
+    if total < n:
+        logger.info('narrow-passage sampler found %d of %d milestones', total, n)
+    return np.concatenate(got)[:n] if got else np.zeros((0, 2))
+
+
+def _gaussian(blocked, n, width, rng):
+    """Boor et al. 1999: of a pair (x, x + N(0, s)), keep the free one if the other is not."""
+    sigma = 0.5 * width
+
+    def draw(m, rng):
+        x = rng.random((m, 2)) * blocked.shape[::-1]
+        y = x + rng.normal(0.0, sigma, (m, 2))
+        xb, xin = _lookup(blocked, x)
+        yb, yin = _lookup(blocked, y)
+        both = xin & yin
+        keep_x, keep_y = both & ~xb & yb, both & xb & ~yb
+        return np.concatenate([x[keep_x], y[keep_y]])
+    return _rejection(draw, n, rng) if n else np.zeros((0, 2))
+
+
+def _bridge(blocked, n, width, rng):
+    """Hsu et al. 2003 bridge test: both ends of a short bridge blocked, its middle free."""
+    sigma = 0.5 * width
+    blocked_cells = np.flatnonzero(blocked.ravel())
+    if n == 0 or len(blocked_cells) == 0:
+        return np.zeros((0, 2))
+
+    def draw(m, rng):
+        x = _uniform(blocked_cells, blocked.shape[1], m, rng)
+        y = x + rng.normal(0.0, sigma, (m, 2))
+        mid = 0.5 * (x + y)
+        yb, _ = _lookup(blocked, y)
+        mb, min_ = _lookup(blocked, mid)
+        return mid[yb & min_ & ~mb]
+    return _rejection(draw, n, rng)
+
+
+def narrow_cells(blocked: np.ndarray, width: float) -> np.ndarray:
+    """Flat indices (sorted) of free cells whose free run along their row or column is short.
+
+    A cell is narrow when the run of free cells through it, along its row or along its
+    column, is at most ``width`` cells long. This is the bridge test of Hsu et al. 2003
+    applied to every cell with axis-aligned bridges: blocked cells (or the map edge) lie
+    on both sides within ``width``. Door openings and narrow corridors are narrow; the
+    middle of a room is not. Runs are found from the free/blocked transitions only.
+    """
+    h, w = blocked.shape
+    found = []
+    for axis in (1, 0):
+        b = blocked if axis == 1 else np.ascontiguousarray(blocked.T)
+        rows, cols = b.shape
+        # Pad every line with a blocked cell at both ends: flattened, the transitions then
+        # alternate run start, run end, and runs never wrap from one line to the next.
+        pad = np.ones((rows, cols + 2), dtype=bool)
+        pad[:, 1:-1] = b
+        flat = pad.ravel()
+        change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+        start, length = change[0::2], change[1::2] - change[0::2]
+        short = length <= width
+        start, length = start[short], length[short]
+        offset = np.arange(length.sum()) - np.repeat(np.cumsum(length) - length, length)
+        idx = np.repeat(start, length) + offset
+        line, pos = idx // (cols + 2), idx % (cols + 2) - 1
+        found.append(line * w + pos if axis == 1 else pos * w + line)
+    cells = np.sort(np.concatenate(found))
+    keep = np.ones(len(cells), dtype=bool)
+    keep[1:] = cells[1:] != cells[:-1]
+    return cells[keep]
+
+
+def _passage(blocked, n, width, rng):
+    """Milestones in narrow cells, spread out: one random narrow cell per block first."""
+    cells = narrow_cells(blocked, width)
+    if n == 0 or len(cells) == 0:
+        return np.zeros((0, 2))
+    w = blocked.shape[1]
+    size = max(1, int(round(width / 4.0)))  # [cells] block edge
+    row, col = cells // w, cells % w
+    block = (row // size) * (w // size + 1) + col // size
+    # One sort of (block, random tie-break) puts a random cell first in every block.
+    order = np.argsort(block * (1 << 20) + rng.integers(0, 1 << 20, len(cells)))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = block[order][1:] != block[order][:-1]
+    picked = cells[order[first]]
+    if len(picked) >= n:
+        picked = np.sort(rng.choice(picked, n, replace=False))
+    else:
+        picked = np.concatenate([picked, cells[rng.integers(0, len(cells), n - len(picked))]])
+    return _offsets(picked, w, rng)
+
+
+NARROW_SAMPLERS = {'gaussian': _gaussian, 'bridge': _bridge, 'passage': _passage}
+
+
+# ---------------------------------------------------------------------- edges
+def _candidate_edges(nodes, k, max_edge_length, narrow_ids, k_narrow):
+    """Unique pairs i < j: each node with its k nearest (narrow ones: k_narrow nearest)."""
+    n = len(nodes)
+    if n < 2:
+        return np.zeros((0, 2), np.int64)
+    tree = cKDTree(nodes)
+    pairs = [_knn_pairs(tree, np.arange(n), min(k, n - 1), max_edge_length)]
+    if len(narrow_ids) and k_narrow > k:
+        pairs.append(_knn_pairs(tree, narrow_ids, min(k_narrow, n - 1), max_edge_length))
+    return _normalise_edges(np.concatenate(pairs), n, checked=True)
+
+
+def _knn_pairs(tree, ids, k, max_edge_length):
+    n = tree.n
+    _, nbr = tree.query(tree.data[ids], k=k + 1, distance_upper_bound=max_edge_length)
+    i = np.repeat(ids, k)
+    j = nbr[:, 1:].ravel()
+    ok = j < n  # cKDTree marks "no neighbour within the bound" with index n
+    return np.stack([i[ok], j[ok]], axis=1)
+
+
+def _normalise_edges(edges: np.ndarray, n: int, checked: bool = False) -> np.ndarray:
+    """Pairs -> sorted unique (i, j) with i < j, no self loops (sort-based, no hashing)."""
+    if not checked and len(edges) and (edges.min() < 0 or edges.max() >= n):
         raise ValueError(f'edge index out of range 0..{n - 1}')
     lo = np.minimum(edges[:, 0], edges[:, 1])
     hi = np.maximum(edges[:, 0], edges[:, 1])
-    keep = lo != hi
-    code = np.unique(lo[keep] * max(n, 1) + hi[keep])
+    code = np.sort((lo * max(n, 1) + hi)[lo != hi])
+    if len(code):
+        keep = np.ones(len(code), dtype=bool)
+        keep[1:] = code[1:] != code[:-1]
+        code = code[keep]
     return np.stack([code // max(n, 1), code % max(n, 1)], axis=1).astype(np.int64)
 
 
+def _edge_lengths(nodes, edges):
+    d = nodes[edges[:, 1]] - nodes[edges[:, 0]]
+    return np.hypot(d[:, 0], d[:, 1])
+
+
+# ---------------------------------------------------------------------- parameters
 def _check_int(name, value, minimum=1):
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
         raise ValueError(f'{name} must be an integer >= {minimum}, got {value!r}')
@@ -205,60 +531,38 @@ def _check_int(name, value, minimum=1):
     return int(value)
 
 
-def prm_star_k(n: int, dim: int = 2) -> int:
-    """PRM* neighbour count k(n) = ceil(e (1 + 1/d) ln n) (Karaman & Frazzoli 2011)."""
-    return max(1, int(math.ceil(math.e * (1.0 + 1.0 / dim) * math.log(max(n, 2)))))
+def _check_float(name, value, lo, hi=math.inf, lo_open=False, finite=True):
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f'{name} must be a number, got {value!r}') from None
+    if math.isnan(value) or (finite and math.isinf(value)):
+        raise ValueError(f'{name} must be a finite number, got {value}')
+    if value < lo or (lo_open and value == lo) or value > hi:
+        bound = f'> {lo}' if lo_open else f'>= {lo}'
+        raise ValueError(f'{name} must be {bound}' + (f' and <= {hi}' if hi < math.inf else '')
+                         + f', got {value}')
+    return value
 
 
-def build_prm(grid: OccupancyGrid, n_samples: int, k: int = 10, robot_radius: float = 0.2,
-              seed: int = 0, connection: str = 'knn', sampler: str = 'uniform',
-              max_edge_length: float = np.inf, allow_unknown: bool = False) -> Roadmap:
-    """Build a PRM on the raw ``grid`` inflated by ``robot_radius`` [m].
-
-    Milestones are ``n_samples`` points in free cells of the inflated grid; each is joined
-    to its ``k`` nearest neighbours (``connection='knn'``) or to ``prm_star_k(n)`` of them
-    (``'prm_star'``), never farther than ``max_edge_length`` [m]; every edge is kept only
-    if its straight segment crosses free cells only. Same seed, same roadmap.
-    """
+def _check_params(grid, n_samples, k, robot_radius, seed, connection, sampler,
+                  max_edge_length, allow_unknown, narrow_fraction, passage_width):
     if not isinstance(grid, OccupancyGrid):
         raise ValueError(f'grid must be an OccupancyGrid, got {type(grid).__name__}')
-    n_samples = _check_int('n_samples', n_samples)
-    k = _check_int('k', k)
     if connection not in CONNECTIONS:
         raise ValueError(f'connection must be one of {CONNECTIONS}, got {connection!r}')
     if sampler not in SAMPLERS:
         raise ValueError(f'sampler must be one of {SAMPLERS}, got {sampler!r}')
-    robot_radius = float(robot_radius)
-    if not math.isfinite(robot_radius) or robot_radius < 0.0:
-        raise ValueError(f'robot_radius must be a finite number >= 0 m, got {robot_radius}')
-    max_edge_length = float(max_edge_length)
-    if math.isnan(max_edge_length) or max_edge_length <= 0.0:
-        raise ValueError(f'max_edge_length must be > 0 m (inf for none), got {max_edge_length}')
-
-    inflated = grid.inflate(robot_radius, allow_unknown)
-    free = np.flatnonzero(inflated.free_mask(allow_unknown).ravel())
-    if len(free) == 0:
-        logger.warning('map has no free cell after inflating by %.3f m: empty roadmap',
-                       robot_radius)
-        return Roadmap.empty()
-    rng = np.random.default_rng(seed)
-    cell = free[rng.integers(0, len(free), n_samples)]
-    cont = np.stack([cell % grid.width, cell // grid.width], axis=1) + rng.random((n_samples, 2))
-    nodes = inflated.cell_to_world(cont - 0.5)
-    if connection == 'prm_star':
-        k = prm_star_k(n_samples)
-    edges = _knn_edges(nodes, k, max_edge_length)
-    ok = inflated.segments_free(nodes[edges[:, 0]], nodes[edges[:, 1]], allow_unknown)
-    return Roadmap.from_graph(nodes, edges[ok])
-
-
-def _knn_edges(nodes, k, max_edge_length):
-    n = len(nodes)
-    kk = min(k + 1, n)
-    if kk < 2:
-        return np.zeros((0, 2), np.int64)
-    dist, nbr = cKDTree(nodes).query(nodes, k=kk, distance_upper_bound=max_edge_length)
-    i = np.repeat(np.arange(n), kk - 1)
-    j = nbr[:, 1:].ravel()
-    ok = j < n
-    return _normalise_edges(np.stack([i[ok], j[ok]], axis=1), n)
+    return {
+        'n_samples': _check_int('n_samples', n_samples),
+        'k': _check_int('k', k),
+        'robot_radius': _check_float('robot_radius', robot_radius, 0.0),
+        'seed': _check_int('seed', seed, minimum=0),
+        'connection': connection,
+        'sampler': sampler,
+        'max_edge_length': _check_float('max_edge_length', max_edge_length, 0.0,
+                                        lo_open=True, finite=False),
+        'allow_unknown': bool(allow_unknown),
+        'narrow_fraction': _check_float('narrow_fraction', narrow_fraction, 0.0, 1.0),
+        'passage_width': _check_float('passage_width', passage_width, 0.0, lo_open=True),
+    }
