@@ -20,4 +20,18 @@ controller_node:
   ros__parameters: {}
 
 sim_node:
-  ros__parameters: {}
+  ros__parameters:
+    yaml_filename: ""        # empty: the world is map_node's "map" topic
+    allow_unknown: false     # unknown cells are walls (warehouse shelves are unknown)
+    start_pose: [-2.0, -0.5, 0.0]   # [m, m, rad]; also where the reset service puts it
+    real_time_factor: 0.0    # 0 = as fast as possible ...
+    max_real_time_factor: 5.0  # ... but at most 5x wall time, so the stack keeps up on 2 cores
+    physics_rate: 100.0      # [Hz sim]
+    odom_rate: 50.0          # [Hz sim]
+    scan_rate: 10.0          # [Hz sim]
+    clock_rate: 50.0         # [Hz sim] every use_sim_time node handles each clock message
+    cmd_timeout: 0.5         # [s sim] no cmd_vel for this long: the robot stops
+    engine: planar           # planar (exact numpy geometry) or bullet (pybullet rayTestBatch)
+    blocker_size: 0.3        # [m] side of the boxes on the blockers topic
+    scan_noise_std: 0.0      # [m]
+    seed: 0

@@ -17,10 +17,11 @@ Both give the same numbers (``test_world.py`` compares them).
 Motion. Every physics step (``physics_dt`` s) the velocities move towards the command
 within the acceleration limits, then the pose follows the exact arc of the mean velocity
 over the step. A step whose end pose would overlap a box is cut short by bisection to the
-last overlap-free fraction (so the robot ends touching the wall, never inside it), both
-velocities drop to zero, and the contact counts once (one count per contact episode: a
-blocked step that follows an unblocked one). A robot already overlapping a box (a blocker
-dropped on it) may move only in ways that do not deepen the overlap.
+last overlap-free fraction (so the robot ends touching the wall, never inside it) and both
+velocities drop to zero. Each contact counts once: a blocked step counts unless the robot
+is still touching from an earlier one (it has not yet moved ``CONTACT_RELEASE`` away;
+stopping, turning or pushing on do not start a new contact). A robot already overlapping
+a box (a blocker dropped on it) may move only in ways that do not deepen the overlap.
 
 Lidar convention (REP 117). ``scan()`` returns ``beams`` ranges [m] at angles
 ``angle_min + i * angle_increment`` counter-clockwise from the robot's heading: ``+inf``
@@ -45,6 +46,7 @@ from mdp_planner.core.occupancy import OccupancyGrid
 
 TWO_PI = 2.0 * math.pi
 CONTACT_TOLERANCE = 1e-6  # [m] signed distance counted as overlap (float noise of the queries)
+CONTACT_RELEASE = 1e-3  # [m] clearance at which a contact is over (the next one counts again)
 BISECTION_STEPS = 10  # a blocked step is resolved to 1/1024 of its length
 ROBOT_GROUP = 4  # pybullet collision group of the robot; static bodies are group 2
 RAY_MASK = 3  # rays hit default (1) and static (2) groups, never the robot (4)
@@ -489,6 +491,7 @@ class World:
         self.steps = 0
         self.collisions = 0
         self.blocked = False  # the last physics step was cut short by a contact
+        self.touching = False  # in contact since the last blocked step (not yet moved away)
         self._clearance = None
         self._bound = -math.inf  # a lower bound of the clearance [m], -inf when unknown
 
@@ -607,6 +610,7 @@ class World:
             self._bound -= travel
             self._clearance = None
             self.blocked = False
+            self.touching &= self._bound <= CONTACT_RELEASE
             return False
         after = self._engine.signed_distance(x, y)
         before = self.clearance() if after < -CONTACT_TOLERANCE else after
@@ -615,6 +619,7 @@ class World:
             self.v, self.omega = v1, w1
             self._clearance = self._bound = after
             self.blocked = False
+            self.touching &= after <= CONTACT_RELEASE
             return False
         # Bisect for the longest overlap-free part of the step.
         lo, hi, best = 0.0, 1.0, None
@@ -632,9 +637,9 @@ class World:
             self._clearance = before
         self._bound = self._clearance
         self.v = self.omega = 0.0
-        if not self.blocked:
+        if not self.touching:
             self.collisions += 1
-        self.blocked = True
+        self.blocked = self.touching = True
         return True
 
     @staticmethod

@@ -1,0 +1,402 @@
+"""sim_node: the simulated robot (World) standing in for a TurtleBot3, on its own sim clock.
+
+Subscribes ``cmd_vel`` (geometry_msgs/Twist: clamped to the limits; NaN or inf is ignored
+with a warning; no command for ``cmd_timeout`` s of sim time stops the robot),
+``blockers`` (geometry_msgs/PoseArray: replaces the dynamic boxes, one square of
+``blocker_size`` per pose) and, when ``yaml_filename`` is empty, ``map`` (latched).
+Publishes ``odom`` (nav_msgs/Odometry: ground-truth pose in ``frame_id``, twist in
+``base_frame_id``), ``scan`` (sensor_msgs/LaserScan, sensor-data QoS, ``scan_frame_id``;
++inf = no return within range_max, REP 117), ``clock`` (rosgraph_msgs/Clock) and
+``collisions`` (std_msgs/UInt32, the running count of contacts, also after a reset).
+Service ``reset`` (std_srvs/Empty) puts the robot back at ``start_pose``, at rest.
+
+The simulation steps in a thread of its own at ``physics_rate`` (sim time), paced to
+``real_time_factor`` times wall time (0: as fast as possible, capped by
+``max_real_time_factor`` when that is > 0, so other nodes sharing the CPU keep up).
+Every stamp is sim time (the clock it publishes), with or without ``use_sim_time``.
+"""
+
+from __future__ import annotations
+
+import array
+import math
+import threading
+import time
+
+import rclpy
+from geometry_msgs.msg import PoseArray, Twist
+from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
+from nav_msgs.msg import Odometry
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.time import Time
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import LaserScan
+from std_msgs.msg import UInt32
+from std_srvs.srv import Empty
+
+from mdp_planner.core.occupancy import MapLoadError, OccupancyGrid
+from mdp_planner.nodes.conversions import msg_to_grid, pose_xy_yaw, yaw_to_quaternion
+from mdp_planner.nodes.parameters import Param, ParameterSet
+from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
+from mdp_planner.sim.world import TWO_PI, LidarConfig, RobotConfig, World
+
+#: parameters whose change rebuilds the world (robot pose kept)
+WORLD_PARAMS = {'allow_unknown', 'physics_rate', 'body_radius', 'max_linear_velocity',
+                'max_angular_velocity', 'max_linear_acceleration', 'max_angular_acceleration',
+                'scan_beams', 'range_min', 'range_max', 'scan_angle_min', 'scan_fov',
+                'scan_noise_std', 'seed', 'engine'}
+MAX_LAG = 0.25  # [s] wall time the loop may fall behind its pace before it stops catching up
+
+
+def _check_pose(value):
+    if len(value) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v)
+                                  for v in value):
+        return 'must be three finite numbers [x, y, yaw]'
+    return None
+
+
+def _stamp(ns: int):
+    return Time(nanoseconds=ns).to_msg()
+
+
+class SimNode(Node):
+    """Run the World, take velocity commands, publish odometry, scans, clock and contacts."""
+
+    def __init__(self, **kwargs):
+        super().__init__('sim_node', **kwargs)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._world = None
+        self._grid = None
+        self._rebuild = False  # the world must be rebuilt (map or world parameter changed)
+        self._reset_pending = False
+        self._blocker_poses = []
+        self._blockers_dirty = False
+        self._cmd = (0.0, 0.0)
+        self._cmd_ns = None  # sim time of the last good command
+        self._sim_ns = 0
+        self._collision_base = 0  # contacts of the worlds before the current one
+        self.params = ParameterSet(self, [
+            Param('yaml_filename', '', 'Nav2 map_server YAML of the world; empty = take the '
+                  '"map" topic', check=self._check_map),
+            Param('allow_unknown', False, 'Unknown cells are free space (default: walls)'),
+            Param('frame_id', 'map', 'Frame of odom poses (the map frame)',
+                  check=lambda v: None if v.strip() else 'must not be empty'),
+            Param('base_frame_id', 'base_footprint', 'Child frame of odom',
+                  check=lambda v: None if v.strip() else 'must not be empty'),
+            Param('scan_frame_id', 'base_scan', 'Frame of the scans',
+                  check=lambda v: None if v.strip() else 'must not be empty'),
+            Param('start_pose', [-2.0, -0.5, 0.0], 'Start pose [x m, y m, yaw rad] in the map '
+                  'frame (at start-up and on the reset service)', check=_check_pose),
+            Param('real_time_factor', 1.0, 'Sim seconds per wall second; 0 = as fast as '
+                  'possible', low=0.0, high=10000.0),
+            Param('max_real_time_factor', 0.0, 'Cap of the as-fast-as-possible mode (sim '
+                  'seconds per wall second); 0 = no cap', low=0.0, high=10000.0),
+            Param('physics_rate', 100.0, 'Physics steps per sim second [Hz]',
+                  low=10.0, high=10000.0),
+            Param('odom_rate', 50.0, 'odom messages per sim second [Hz]', low=0.1, high=1000.0),
+            Param('scan_rate', 10.0, 'scan messages per sim second [Hz]', low=0.1, high=1000.0),
+            Param('clock_rate', 100.0, 'clock messages per sim second [Hz]',
+                  low=1.0, high=10000.0),
+            Param('cmd_timeout', 0.5, 'Sim seconds without cmd_vel before the robot stops',
+                  low=0.01, high=3600.0),
+            Param('body_radius', 0.105, 'Robot body radius [m] (collision cylinder)',
+                  low=0.01, high=5.0),
+            Param('max_linear_velocity', 0.22, 'Linear velocity limit [m/s]', low=0.0, high=10.0),
+            Param('max_angular_velocity', 2.84, 'Angular velocity limit [rad/s]',
+                  low=0.0, high=50.0),
+            Param('max_linear_acceleration', 2.5, 'Linear acceleration limit [m/s^2]',
+                  low=0.01, high=100.0),
+            Param('max_angular_acceleration', 3.2, 'Angular acceleration limit [rad/s^2]',
+                  low=0.01, high=500.0),
+            Param('scan_beams', 360, 'Lidar beams per scan', low=1, high=100000),
+            Param('range_min', 0.12, 'Lidar minimum range [m]', low=0.0, high=100.0),
+            Param('range_max', 3.5, 'Lidar maximum range [m]', low=0.01, high=1000.0),
+            Param('scan_angle_min', 0.0, 'Angle of the first beam [rad] from the heading, '
+                  'counter-clockwise', low=-TWO_PI, high=TWO_PI),
+            Param('scan_fov', TWO_PI, 'Lidar field of view [rad]', low=1e-3, high=TWO_PI),
+            Param('scan_noise_std', 0.0, 'Gaussian range noise [m] (seeded)', low=0.0, high=1.0),
+            Param('blocker_size', 0.3, 'Side of the square blocker boxes [m]',
+                  low=0.01, high=100.0),
+            Param('seed', 0, 'Seed of the lidar noise', low=0, high=2**31 - 1),
+            Param('engine', 'planar', 'Geometry engine: exact numpy (planar) or pybullet',
+                  choices=('planar', 'bullet')),
+        ], on_change=self._on_params_changed,
+            cross_check=lambda v: None if v['range_min'] < v['range_max']
+            else 'range_min must be below range_max')
+        self.odom_pub = self.create_publisher(Odometry, 'odom', RELIABLE)
+        self.scan_pub = self.create_publisher(LaserScan, 'scan', SENSOR)
+        self.clock_pub = self.create_publisher(Clock, 'clock', RELIABLE)
+        self.collisions_pub = self.create_publisher(UInt32, 'collisions', RELIABLE)
+        self.create_subscription(Twist, 'cmd_vel', self.cmd_callback, RELIABLE)
+        self.create_subscription(PoseArray, 'blockers', self.blockers_callback, RELIABLE)
+        self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
+        self.create_service(Empty, 'reset', self.reset_callback)
+        self._pending_grid = None
+        self._load_yaml()
+        self._thread = threading.Thread(target=self._run, name='sim', daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ parameters
+    def _check_map(self, path: str):
+        if not path.strip():
+            return None
+        try:
+            self._checked = (path, OccupancyGrid.from_yaml(path))
+        except (MapLoadError, OSError) as exc:
+            return str(exc)
+        return None
+
+    def _load_yaml(self):
+        path = self.params['yaml_filename']
+        if not path.strip():
+            self.get_logger().info('no yaml_filename: waiting for the "map" topic')
+            return
+        checked = getattr(self, '_checked', None)
+        try:
+            grid = checked[1] if checked and checked[0] == path else OccupancyGrid.from_yaml(
+                path)
+        except (MapLoadError, OSError) as exc:
+            self.get_logger().error(f'cannot load map: {exc}')
+            return
+        self._checked = None
+        self._set_grid(grid, f'map {path}')
+
+    def _set_grid(self, grid: OccupancyGrid, what: str):
+        with self._lock:
+            self._pending_grid = (grid, what)
+            self._rebuild = True
+
+    def _on_params_changed(self, names: set):
+        if 'yaml_filename' in names:
+            self._load_yaml()
+        if names & WORLD_PARAMS:
+            with self._lock:
+                self._rebuild = True
+        if 'blocker_size' in names:
+            with self._lock:
+                self._blockers_dirty = True
+
+    # ------------------------------------------------------------------ inputs
+    def cmd_callback(self, msg: Twist):
+        v, omega = msg.linear.x, msg.angular.z
+        if not (math.isfinite(v) and math.isfinite(omega)):
+            self.get_logger().warning(f'ignoring a non-finite cmd_vel (v={v}, omega={omega})',
+                                      throttle_duration_sec=1.0)
+            return
+        with self._lock:
+            self._cmd = (v, omega)
+            self._cmd_ns = self._sim_ns
+
+    def blockers_callback(self, msg: PoseArray):
+        frame = msg.header.frame_id
+        if frame and frame != self.params['frame_id']:
+            self.get_logger().error(f'ignoring blockers in frame "{frame}": expected '
+                                    f'"{self.params["frame_id"]}"')
+            return
+        poses = []
+        for pose in msg.poses:
+            x, y, yaw = pose_xy_yaw(pose)
+            if not all(math.isfinite(v) for v in (x, y, yaw)):
+                self.get_logger().error(f'ignoring a blocker at a non-finite pose ({x}, {y})')
+                continue
+            poses.append((x, y, yaw))
+        with self._lock:
+            self._blocker_poses = poses
+            self._blockers_dirty = True
+        self.get_logger().info(f'{len(poses)} blockers')
+
+    def map_callback(self, msg: OccupancyGridMsg):
+        if self.params['yaml_filename'].strip():
+            return  # a map file was given: it wins over the topic
+        try:
+            grid = msg_to_grid(msg)
+        except ValueError as exc:
+            self.get_logger().error(f'ignoring a bad map message: {exc}')
+            return
+        self._set_grid(grid, 'the "map" topic')
+
+    def reset_callback(self, request, response):
+        with self._lock:
+            self._reset_pending = True
+        return response
+
+    # ------------------------------------------------------------------ simulation
+    def _make_world(self, grid: OccupancyGrid, old) -> World:
+        p = self.params
+        robot = RobotConfig(radius=p['body_radius'], max_linear=p['max_linear_velocity'],
+                            max_angular=p['max_angular_velocity'],
+                            max_linear_accel=p['max_linear_acceleration'],
+                            max_angular_accel=p['max_angular_acceleration'])
+        lidar = LidarConfig(beams=p['scan_beams'], range_min=p['range_min'],
+                            range_max=p['range_max'], angle_min=p['scan_angle_min'],
+                            fov=p['scan_fov'], noise_std=p['scan_noise_std'])
+        world = World(grid, robot, lidar, physics_dt=1.0 / p['physics_rate'],
+                      allow_unknown=p['allow_unknown'], seed=p['seed'], engine=p['engine'])
+        world.reset(old.pose if old is not None else p['start_pose'])
+        return world
+
+    def _prepare(self):
+        """Apply what the callbacks asked for; returns the world (None without a map)."""
+        with self._lock:
+            rebuild, pending = self._rebuild, self._pending_grid
+            self._rebuild, self._pending_grid = False, None
+        if rebuild:
+            if pending is not None:
+                self._grid, what = pending
+            if self._grid is not None:
+                t0 = time.perf_counter()
+                keep = self._world if pending is None else None
+                try:
+                    world = self._make_world(self._grid, keep)
+                except ValueError as exc:
+                    self.get_logger().error(f'cannot build the world: {exc}')
+                    return self._world
+                with self._lock:
+                    if self._world is not None:
+                        self._collision_base += self._world.collisions
+                        self._world.close()
+                    self._world = world
+                    self._blockers_dirty = True
+                if pending is not None:
+                    self.get_logger().info(
+                        f'world from {what}: {len(world.static_boxes)} static boxes for '
+                        f'{int((self._grid.blocked(world.allow_unknown)).sum())} blocked '
+                        f'cells, built in {1e3 * (time.perf_counter() - t0):.0f} ms')
+                if world.clearance() < 0.0:
+                    self.get_logger().error(f'the robot at {world.pose} overlaps an obstacle')
+        with self._lock:
+            world = self._world
+            if world is None:
+                return None
+            if self._blockers_dirty:
+                size = self.params['blocker_size']
+                world.set_blockers(self._blocker_poses, size=(size, size))
+                self._blockers_dirty = False
+            if self._reset_pending:
+                self._reset_pending = False
+                self._collision_base += world.collisions
+                world.reset(self.params['start_pose'])
+                self._cmd, self._cmd_ns = (0.0, 0.0), None
+                self.get_logger().info(f'reset to {self.params["start_pose"]}')
+        return world
+
+    def _run(self):
+        next_pub = {'odom': 0, 'scan': 0, 'clock': 0, 'collisions': 0}
+        anchor = None  # (wall s, sim ns) the pacing is measured from
+        pace = None
+        last_count = -1
+        last_yield = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                world = self._prepare()
+            except Exception as exc:  # noqa: BLE001 - the loop must survive anything
+                self.get_logger().error(f'simulation setup failed: {exc}')
+                world = None
+            if world is None:
+                self._stop.wait(0.05)
+                anchor = None
+                continue
+            p = self.params.values
+            dt_ns = int(round(world.physics_dt * 1e9))
+            with self._lock:
+                if self._cmd_ns is None or self._sim_ns - self._cmd_ns > p['cmd_timeout'] * 1e9:
+                    world.set_command(0.0, 0.0)
+                else:
+                    world.set_command(*self._cmd)
+                world.step()
+                self._sim_ns += dt_ns
+                now = self._sim_ns
+                due = {k: now >= t for k, t in next_pub.items()}
+                pose, vel = world.pose, world.velocity
+                ranges = world.scan() if due['scan'] else None
+                count = self._collision_base + world.collisions
+                lidar = world.lidar
+            for key, rate in (('odom', p['odom_rate']), ('scan', p['scan_rate']),
+                              ('clock', p['clock_rate']), ('collisions', 1.0)):
+                if due[key]:
+                    next_pub[key] = max(next_pub[key] + int(1e9 / rate), now)
+            if due['clock']:
+                self.clock_pub.publish(Clock(clock=_stamp(now)))
+            if due['odom']:
+                self.odom_pub.publish(self._odom(now, pose, vel))
+            if ranges is not None:
+                self.scan_pub.publish(self._scan(now, ranges, lidar))
+            if due['collisions'] or count != last_count:
+                self.collisions_pub.publish(UInt32(data=count))
+                last_count = count
+            # Pacing: sleep to the wall time this sim time is due at.
+            factor = p['real_time_factor'] or p['max_real_time_factor']
+            wall = time.monotonic()
+            if factor != pace or anchor is None:
+                anchor, pace = (wall, now), factor
+            if factor > 0.0:
+                due_wall = anchor[0] + (now - anchor[1]) * 1e-9 / factor
+                if due_wall > wall:
+                    time.sleep(due_wall - wall)
+                elif wall - due_wall > MAX_LAG:
+                    anchor = (wall, now)  # too slow for this pace: do not try to catch up
+            elif wall - last_yield > 2e-3:
+                time.sleep(0)  # let the executor threads have the interpreter
+                last_yield = wall
+
+    def _odom(self, ns: int, pose, vel) -> Odometry:
+        msg = Odometry()
+        msg.header.stamp = _stamp(ns)
+        msg.header.frame_id = self.params['frame_id']
+        msg.child_frame_id = self.params['base_frame_id']
+        msg.pose.pose.position.x, msg.pose.pose.position.y = float(pose[0]), float(pose[1])
+        msg.pose.pose.orientation = yaw_to_quaternion(pose[2])
+        msg.twist.twist.linear.x, msg.twist.twist.angular.z = float(vel[0]), float(vel[1])
+        return msg
+
+    def _scan(self, ns: int, ranges, lidar: LidarConfig) -> LaserScan:
+        msg = LaserScan()
+        msg.header.stamp = _stamp(ns)
+        msg.header.frame_id = self.params['scan_frame_id']
+        msg.angle_min = float(lidar.angle_min)
+        msg.angle_increment = float(lidar.angle_increment)
+        msg.angle_max = float(lidar.angle_min + lidar.angle_increment * (lidar.beams - 1))
+        msg.scan_time = float(1.0 / self.params['scan_rate'])
+        msg.range_min = float(lidar.range_min)
+        msg.range_max = float(lidar.range_max)
+        msg.ranges = array.array('f', ranges.tobytes())
+        return msg
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def sim_time(self) -> float:
+        """Simulated time [s] since start."""
+        return self._sim_ns * 1e-9
+
+    @property
+    def world(self):
+        """The current World (None before a map); do not step it from outside."""
+        return self._world
+
+    def destroy_node(self):
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)
+        with self._lock:
+            if self._world is not None:
+                self._world.close()
+        return super().destroy_node()
+
+
+def main(args=None):
+    """Run sim_node until interrupted."""
+    rclpy.init(args=args)
+    node = SimNode()
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,200 @@
+"""sim_node on sim time: cmd_vel in, odom/scan/clock/collisions out, watchdog, blockers, reset."""
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from conftest import DEFAULT_MAP, spin_until, wait_for_subscribers
+
+START = [-2.0, -0.5, 0.0]  # free space on the TurtleBot3 sandbox, facing +x
+
+
+class Probe:
+    """The other side of sim_node: publishes commands and blockers, keeps what comes back."""
+
+    def __init__(self, ros, executor):
+        from geometry_msgs.msg import PoseArray, Twist
+        from nav_msgs.msg import Odometry
+        from rclpy.node import Node
+        from rosgraph_msgs.msg import Clock
+        from sensor_msgs.msg import LaserScan
+        from std_msgs.msg import UInt32
+        from std_srvs.srv import Empty
+
+        from mdp_planner.nodes.qos import RELIABLE, SENSOR
+        self.node = Node('sim_probe')
+        executor.add_node(self.node)
+        self.executor = executor
+        self.odom, self.scans, self.clock, self.collisions = [], [], [], []
+        self.cmd_pub = self.node.create_publisher(Twist, 'cmd_vel', RELIABLE)
+        self.blocker_pub = self.node.create_publisher(PoseArray, 'blockers', RELIABLE)
+        self.node.create_subscription(Odometry, 'odom', self.odom.append, RELIABLE)
+        self.node.create_subscription(LaserScan, 'scan', self.scans.append, SENSOR)
+        self.node.create_subscription(Clock, 'clock', self.clock.append, RELIABLE)
+        self.node.create_subscription(UInt32, 'collisions', self.collisions.append, RELIABLE)
+        self.reset_client = self.node.create_client(Empty, 'reset')
+        self._twist = Twist
+        self._empty = Empty
+
+    def send(self, v, omega):
+        msg = self._twist()
+        msg.linear.x, msg.angular.z = float(v), float(omega)
+        self.cmd_pub.publish(msg)
+
+    def x(self):
+        return self.odom[-1].pose.pose.position.x
+
+    def sim_time(self):
+        t = self.clock[-1].clock
+        return t.sec + 1e-9 * t.nanosec
+
+    def odom_time(self):
+        """Stamp [s] of the newest odometry (messages may lag the clock a little)."""
+        t = self.odom[-1].header.stamp
+        return t.sec + 1e-9 * t.nanosec
+
+    def drive(self, v, omega, until, timeout=15.0):
+        """Publish the command every spin until ``until()`` holds (wall ``timeout``)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not until():
+            self.send(v, omega)
+            self.executor.spin_once(timeout_sec=0.01)
+        return until()
+
+    def reset(self):
+        assert self.reset_client.wait_for_service(timeout_sec=5.0)
+        future = self.reset_client.call_async(self._empty.Request())
+        assert spin_until(self.executor, future.done, timeout=5.0)
+
+
+def make_sim(executor, **params):
+    from rclpy.parameter import Parameter
+
+    from mdp_planner.nodes.sim_node import SimNode
+    # As fast as possible, capped so that this one test executor keeps up with the topics.
+    values = dict(yaml_filename=str(DEFAULT_MAP), start_pose=START, real_time_factor=0.0,
+                  max_real_time_factor=10.0, cmd_timeout=0.5)
+    values.update(params)
+    node = SimNode(parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
+    executor.add_node(node)
+    return node
+
+
+def test_drive_clock_watchdog_and_bad_commands(ros, executor, capfd):
+    sim = make_sim(executor)
+    probe = Probe(ros, executor)
+    assert wait_for_subscribers(executor, probe.cmd_pub)
+    assert spin_until(executor, lambda: probe.odom and probe.scans and probe.clock)
+    odom, scan = probe.odom[-1], probe.scans[-1]
+    assert odom.header.frame_id == 'map' and odom.child_frame_id == 'base_footprint'
+    assert scan.header.frame_id == 'base_scan' and len(scan.ranges) == 360
+    assert scan.range_min == pytest.approx(0.12) and scan.range_max == pytest.approx(3.5)
+    assert scan.angle_increment == pytest.approx(2 * math.pi / 360)
+    assert odom.pose.pose.position.x == pytest.approx(START[0], abs=1e-6)
+
+    # As fast as possible: sim time runs well ahead of wall time.
+    wall0, sim0 = time.monotonic(), probe.sim_time()
+    spin_until(executor, lambda: False, timeout=1.0)
+    assert (probe.sim_time() - sim0) / (time.monotonic() - wall0) > 3.0
+
+    # cmd_vel moves the robot, clamped to 0.22 m/s.
+    x0, t0 = probe.x(), probe.odom_time()
+    assert probe.drive(1.0, 0.0, lambda: probe.odom_time() > t0 + 2.0)
+    v = probe.odom[-1].twist.twist.linear.x
+    assert v == pytest.approx(0.22, abs=1e-6)
+    travelled = probe.x() - x0
+    assert 0.3 < travelled <= 0.22 * (probe.odom_time() - t0) + 1e-3
+
+    # Silence: the watchdog (0.5 s) stops the robot; commands still queued in the
+    # executor when we fell silent may count for a little more sim time.
+    spin_until(executor, lambda: False, timeout=0.5)  # drain what is still queued
+    assert probe.odom[-1].twist.twist.linear.x == 0.0
+    x_stop = probe.x()
+    t3 = probe.odom_time()
+    assert spin_until(executor, lambda: probe.odom_time() > t3 + 1.0)
+    assert probe.x() == x_stop
+
+    # NaN and inf are ignored with a warning; the robot stays put.
+    t2 = probe.odom_time()
+    probe.drive(float('nan'), 0.0, lambda: probe.odom_time() > t2 + 0.5)
+    probe.drive(0.1, float('inf'), lambda: probe.odom_time() > t2 + 1.0)
+    assert probe.x() == pytest.approx(x_stop, abs=1e-9)
+    assert 'non-finite cmd_vel' in capfd.readouterr().err
+    assert sim.world.collisions == 0
+
+
+def test_blockers_collisions_and_reset(ros, executor):
+    from geometry_msgs.msg import Pose, PoseArray
+    sim = make_sim(executor, blocker_size=0.2)
+    probe = Probe(ros, executor)
+    assert wait_for_subscribers(executor, probe.blocker_pub)
+    assert spin_until(executor, lambda: probe.scans and probe.collisions)
+    ahead = probe.scans[-1].ranges[0]
+    assert ahead > 1.2
+    msg = PoseArray()
+    msg.header.frame_id = 'map'
+    pose = Pose()
+    pose.position.x, pose.position.y, pose.orientation.w = START[0] + 1.0, START[1], 1.0
+    msg.poses = [pose]
+    probe.blocker_pub.publish(msg)
+    # The box's near face is 0.9 m ahead of the lidar.
+    assert spin_until(executor, lambda: abs(probe.scans[-1].ranges[0] - 0.9) < 0.01)
+    assert probe.collisions[-1].data == 0
+
+    # Full speed into the blocker: it stops at the face, the count rises.
+    face = START[0] + 0.9 - sim.world.robot.radius
+    assert probe.drive(0.22, 0.0, lambda: probe.collisions[-1].data >= 1)
+    t = probe.odom_time()
+    probe.drive(0.22, 0.0, lambda: probe.odom_time() > t + 1.0)
+    assert face - 2e-3 <= probe.x() <= face + 1e-6
+    assert probe.collisions[-1].data == 1
+
+    # reset: back at the start, the running count kept.
+    spin_until(executor, lambda: False, timeout=0.5)  # drain the commands still queued
+    probe.reset()
+    assert spin_until(executor, lambda: abs(probe.x() - START[0]) < 1e-6)
+    assert probe.odom[-1].twist.twist.linear.x == 0.0
+    assert probe.collisions[-1].data == 1
+
+    # An empty PoseArray removes the blockers.
+    probe.blocker_pub.publish(PoseArray())
+    assert spin_until(executor, lambda: probe.scans[-1].ranges[0] == pytest.approx(ahead))
+
+
+def test_map_topic_and_parameter_checks(ros, executor, tmp_path):
+    from rclpy.parameter import Parameter
+
+    from mdp_planner.core.occupancy import OccupancyGrid
+    from mdp_planner.nodes.conversions import grid_to_msg
+    from mdp_planner.nodes.qos import LATCHED
+    from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
+    sim = make_sim(executor, yaml_filename='', real_time_factor=1.0, start_pose=[1.0, 1.0, 0.0])
+    probe = Probe(ros, executor)
+    spin_until(executor, lambda: False, timeout=0.3)
+    assert not probe.odom  # no map yet: nothing runs
+    data = np.zeros((60, 60), dtype=np.int8)
+    data[:, 50:] = 100  # a wall from x = 2 m: 1 m ahead of (1, 1)
+    grid = OccupancyGrid(data, 0.05, (-0.5, -0.5, 0.0))
+    map_pub = probe.node.create_publisher(OccupancyGridMsg, 'map', LATCHED)
+    map_pub.publish(grid_to_msg(grid, 'map', probe.node.get_clock().now().to_msg()))
+    assert spin_until(executor, lambda: probe.scans and probe.clock)
+    assert probe.scans[-1].ranges[0] == pytest.approx(1.0, abs=0.05)
+
+    # real_time_factor 1: sim time follows wall time.
+    wall0, sim0 = time.monotonic(), probe.sim_time()
+    spin_until(executor, lambda: False, timeout=1.0)
+    rate = (probe.sim_time() - sim0) / (time.monotonic() - wall0)
+    assert 0.7 < rate < 1.1
+
+    # Invalid values are rejected with a reason; nothing changes.
+    for name, value in (('range_min', 5.0), ('start_pose', [0.0, float('nan'), 0.0]),
+                        ('start_pose', [1.0, 2.0]), ('engine', 'ode'),
+                        ('yaml_filename', str(tmp_path / 'missing.yaml'))):
+        result = sim.set_parameters([Parameter(name, value=value)])[0]
+        assert not result.successful and result.reason
+    assert sim.params['range_min'] == pytest.approx(0.12)
+    # A valid runtime change takes effect: a shorter lidar range no longer sees the wall.
+    assert sim.set_parameters([Parameter('range_max', value=0.8)])[0].successful
+    assert spin_until(executor, lambda: math.isinf(probe.scans[-1].ranges[0]))
