@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from conftest import DEFAULT_MAP, MAPS
 from mdp_planner.core.occupancy import OccupancyGrid
@@ -205,6 +206,22 @@ def test_planar_cast_is_exact():
         assert np.allclose(got[finite], ref[finite], atol=1e-9)
 
 
+def test_sealed_pockets_are_filled():
+    data = np.zeros((40, 40), dtype=np.int8)
+    data[5:9, 5:9] = 100
+    data[6:8, 6:8] = 0  # a 0.1 m pocket inside a pillar: too small for the robot
+    data[20:35, 20:35] = 100
+    data[21:34, 21:34] = 0  # a walled-in 0.65 m room: the robot fits, it stays free
+    grid = OccupancyGrid(data, RES, (0.0, 0.0, 0.0))
+    world = World(grid, engine='planar')
+    engine = world._engine
+    assert engine.signed_distance(0.35, 0.35) < -engine.radius  # pocket centre: solid
+    world.reset((1.375, 1.375, 0.0))
+    assert world.clearance() > 0.1  # room centre: free
+    plain = grid_boxes(grid)
+    assert len(world.static_boxes) < len(plain)
+
+
 def rasterise(rects, shape):
     covered = np.zeros(shape, dtype=bool)
     for r, c, h, w in rects:
@@ -224,9 +241,9 @@ def test_merge_rectangles_covers_exactly():
 @pytest.mark.parametrize('name', ['tb3_sandbox', 'warehouse'])
 def test_real_map_boxes(name):
     grid = OccupancyGrid.from_yaml(str(MAPS / f'{name}.yaml'))
-    boxes = grid_boxes(grid)
+    boxes = grid_boxes(grid, seal_radius=0.105)
     occupied = int(np.count_nonzero(grid.data >= 65))
-    assert len(boxes) < 0.2 * occupied  # measured: 18.5% (tb3_sandbox), 5.2% (warehouse)
+    assert len(boxes) < 0.2 * occupied  # measured: 17.6% (tb3_sandbox), 3.8% (warehouse)
     rng = np.random.default_rng(0)
 
     def inside(cells):
@@ -236,12 +253,16 @@ def test_real_map_boxes(name):
             hit |= (np.abs(p[:, 0] - cx) < sx / 2) & (np.abs(p[:, 1] - cy) < sy / 2)
         return hit
 
-    free = np.argwhere(grid.free_mask())
+    # No cell where the robot fits is inside a box (only sealed pockets may be).
+    free = np.argwhere(grid.free_mask() & (grid.clearance() >= 0.105))
     assert not inside(free[rng.integers(len(free), size=3000)]).any()
-    # Every blocked cell that touches free space is inside a box.
+    # Every blocked cell next to a cell where the robot fits is inside a box.
     blocked = grid.blocked()
+    labels, _ = ndimage.label(~blocked)
+    roomy = np.unique(labels[grid.free_mask() & (grid.clearance() >= 0.105)])
+    open_free = np.isin(labels, roomy[roomy > 0])
     near_free = np.zeros_like(blocked)
-    near_free[1:-1, 1:-1] = (~blocked[:-2, 1:-1] | ~blocked[2:, 1:-1]
-                             | ~blocked[1:-1, :-2] | ~blocked[1:-1, 2:])
+    near_free[1:-1, 1:-1] = (open_free[:-2, 1:-1] | open_free[2:, 1:-1]
+                             | open_free[1:-1, :-2] | open_free[1:-1, 2:])
     edge = np.argwhere(blocked & near_free)
     assert inside(edge[rng.integers(len(edge), size=3000)]).all()

@@ -3,7 +3,8 @@
 Geometry. Blocked cells of the grid (occupied, and unknown unless ``allow_unknown``) are
 merged into a few axis-aligned boxes (greedy rectangle cover, :func:`merge_rectangles`);
 only blocked cells that touch free space must be covered, the rest may be, so a solid
-block of unknown becomes a handful of boxes. The map edge is a wall. Boxes are
+block of unknown becomes a handful of boxes. Walled-in pockets too small for the robot
+are filled (:func:`grid_boxes`). The map edge is a wall. Boxes are
 ``wall_height`` tall and stand on z = 0; the robot is a vertical cylinder.
 
 Engines. ``engine='bullet'`` (default) keeps the boxes in a private pybullet DIRECT client
@@ -138,17 +139,29 @@ def merge_rectangles(allowed: np.ndarray, required: Optional[np.ndarray] = None)
     return np.asarray(rects, dtype=np.int64)
 
 
-def grid_boxes(grid: OccupancyGrid, allow_unknown: bool = False,
-               border: bool = True) -> np.ndarray:
+def grid_boxes(grid: OccupancyGrid, allow_unknown: bool = False, border: bool = True,
+               seal_radius: float = 0.0) -> np.ndarray:
     """Static boxes standing for the blocked cells of ``grid``.
 
     Returns (N, 5) float ``(cx, cy, sx, sy, yaw)``: centre [m] and size [m] in the map
     frame, yaw [rad] the grid's. With ``border`` the ring of cells around the grid is
-    blocked, so the robot cannot leave the map.
+    blocked, so the robot cannot leave the map. With ``seal_radius`` [m] > 0, pockets of
+    free space walled in on every side (4-connected free components) where a disc of that
+    radius fits nowhere count as blocked: the robot can never be in them and no ray
+    reaches into them, so filling them changes nothing but the box count.
     """
     blocked = grid.blocked(allow_unknown)
     if border:
         blocked = np.pad(blocked, 1, constant_values=True)
+    if seal_radius > 0.0 and blocked.any():
+        labels, n = ndimage.label(~blocked)
+        if n:
+            clearance = ndimage.distance_transform_edt(~blocked) * grid.resolution
+            widest = ndimage.maximum(clearance, labels, index=np.arange(1, n + 1))
+            # A disc centred anywhere in a cell is within 0.21 cells of fitting at its
+            # centre; 0.25 cells of margin keeps every pocket the robot could be in.
+            sealed = np.concatenate([[False], widest < seal_radius - 0.25 * grid.resolution])
+            blocked = blocked | sealed[labels]
     free = ~blocked
     required = blocked & ndimage.binary_dilation(free, structure=np.ones((3, 3), bool))
     rects = merge_rectangles(blocked, required).astype(np.float64)
@@ -465,7 +478,7 @@ class World:
         """Replace the static world by the boxes of ``grid`` plus ``boxes`` (N, 5)."""
         parts = [np.zeros((0, 5))]
         if grid is not None:
-            parts.append(grid_boxes(grid, self.allow_unknown))
+            parts.append(grid_boxes(grid, self.allow_unknown, seal_radius=self.robot.radius))
         if boxes is not None:
             parts.append(np.asarray(boxes, dtype=np.float64).reshape(-1, 5))
         self.static_boxes = np.concatenate(parts)

@@ -1,0 +1,212 @@
+"""Simulation benchmark: World stepping speed on real maps and LocalNavEnv steps per second.
+
+Two parts, in one run so that the ratios compare like with like on a busy machine:
+
+``world``  ``../shared/maps/`` tb3_sandbox, depot, warehouse: static boxes after rectangle
+           merging against the occupied cells (target <= 5%), and the as-fast-as-possible
+           loop of sim_node (physics 100 Hz, a new command at 50 Hz, a 360-beam scan at
+           10 Hz) driving a wandering robot from seeded free start poses: achieved
+           real-time factor (sim s per wall s; target >= 50 on warehouse) and scans per
+           second alone. The anchor is pybullet (``engine='bullet'``: getClosestPoints +
+           rayTestBatch); ``planar`` is our exact numpy engine on the same boxes.
+``env``    LocalNavEnv (24 sectors, 360 beams, difficulty ``mixed``) steps per second with
+           resets included (target >= 3,000 single process): random actions and a
+           go-to-target proportional controller (longer episodes), the planar engine and the
+           pybullet engine as anchor; and ``gymnasium.vector.AsyncVectorEnv`` over 2
+           processes (steps of all envs per second).
+
+``--quick``: 10 s of sim per map and engine, 3,000 env steps. Results go to
+``benchmarks/results/sim.json`` (``sim_quick.json`` with ``--quick``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / 'benchmarks' / 'results'
+MAPS = ROOT.parent / 'shared' / 'maps'
+sys.path.insert(0, str(ROOT))
+
+from mdp_planner.core.occupancy import OccupancyGrid  # noqa: E402
+from mdp_planner.sim.nav_env import LocalNavEnv, command_to_action  # noqa: E402
+from mdp_planner.sim.world import World, grid_boxes  # noqa: E402
+
+MAP_NAMES = ['tb3_sandbox', 'depot', 'warehouse']
+ENGINES = ['bullet', 'planar']  # anchor first
+PHYSICS_DT = 0.01  # [s] 100 Hz, sim_node's default
+CONTROL_DT = 0.02  # [s] 50 Hz
+SCAN_EVERY = 5  # control periods per scan: 10 Hz
+SEED = 0
+
+
+def start_poses(grid, n, rng):
+    """``n`` seeded poses in free space at least 0.3 m from obstacles."""
+    cells = np.argwhere(grid.clearance() >= 0.3)
+    pick = cells[rng.integers(len(cells), size=n)]
+    xy = grid.cell_to_world(pick[:, ::-1])
+    return [(x, y, rng.uniform(-math.pi, math.pi)) for x, y in xy]
+
+
+def run_world(grid, engine, sim_seconds, bar):
+    """sim_node's loop without ROS: returns build time, RTF, physics and scan rates."""
+    t0 = time.perf_counter()
+    world = World(grid, engine=engine, physics_dt=PHYSICS_DT)
+    build = time.perf_counter() - t0
+    rng = np.random.default_rng(SEED)
+    poses = start_poses(grid, 5, rng)
+    periods = int(round(sim_seconds / CONTROL_DT / len(poses)))
+    cmds = np.column_stack([rng.uniform(0.05, 0.22, periods), rng.uniform(-1.5, 1.5, periods)])
+    scans = 0
+    t0 = time.perf_counter()
+    for pose in poses:
+        world.reset(pose)
+        for k in range(periods):
+            world.set_command(*cmds[k])
+            world.step(CONTROL_DT)
+            if k % SCAN_EVERY == 0:
+                world.scan()
+                scans += 1
+        bar.update(1)
+    wall = time.perf_counter() - t0
+    sim = len(poses) * periods * CONTROL_DT
+    # Scans alone, at the same poses.
+    t0 = time.perf_counter()
+    for pose in poses:
+        world.reset(pose)
+        for _ in range(40):
+            world.scan()
+    scan_rate = 200 / (time.perf_counter() - t0)
+    out = dict(engine=engine, build_s=build, sim_s=sim, wall_s=wall, rtf=sim / wall,
+               physics_steps_per_s=sim / PHYSICS_DT / wall, scans_per_s=scan_rate,
+               collisions=world.collisions)
+    world.close()
+    return out
+
+
+def go_to_target(obs):
+    """Turn towards the target (observation's bearing), drive when facing it."""
+    bearing = math.atan2(obs[-3], obs[-4])
+    return command_to_action(0.22 if abs(bearing) < 0.3 else 0.0,
+                             float(np.clip(2.0 * bearing, -2.84, 2.84)))
+
+
+def run_env(engine, policy, steps):
+    """Single-process LocalNavEnv steps per second, resets included."""
+    env = LocalNavEnv(difficulty='mixed', engine=engine)
+    rng = np.random.default_rng(SEED)
+    obs, _ = env.reset(seed=SEED)
+    episodes = successes = collisions = 0
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        action = rng.uniform(-1, 1, 2) if policy == 'random' else go_to_target(obs)
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            episodes += 1
+            successes += info['is_success']
+            collisions += info['collision']
+            obs, _ = env.reset()
+    wall = time.perf_counter() - t0
+    env.close()
+    return dict(engine=engine, policy=policy, steps=steps, steps_per_s=steps / wall,
+                episodes=episodes, success_rate=successes / max(episodes, 1),
+                collision_rate=collisions / max(episodes, 1))
+
+
+def run_vector(steps, n_envs=2):
+    """Steps per second (all envs) of an AsyncVectorEnv over ``n_envs`` processes."""
+    import gymnasium as gym
+    envs = gym.vector.AsyncVectorEnv([lambda: LocalNavEnv(difficulty='mixed')] * n_envs)
+    envs.reset(seed=SEED)
+    envs.action_space.seed(SEED)
+    calls = steps // n_envs
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        envs.step(envs.action_space.sample())
+    wall = time.perf_counter() - t0
+    envs.close()
+    return dict(n_envs=n_envs, steps=calls * n_envs, steps_per_s=calls * n_envs / wall)
+
+
+def print_tables(res):
+    """The tables of the README."""
+    print('Static boxes after rectangle merging (blocked = occupied + unknown + map edge)')
+    print(f"{'map':<12}{'cells':>12}{'occupied':>10}{'blocked':>10}{'boxes':>8}"
+          f"{'boxes/occ':>11}{'merge s':>9}")
+    for m in res['maps']:
+        print(f"{m['map']:<12}{m['cells']:>12}{m['occupied']:>10}{m['blocked']:>10}"
+              f"{m['boxes']:>8}{100 * m['boxes'] / m['occupied']:>10.1f}%{m['merge_s']:>9.2f}")
+    print()
+    print('As-fast-as-possible loop: physics 100 Hz, command 50 Hz, 360-beam scan 10 Hz '
+          '(RTF = sim s / wall s)')
+    print(f"{'map':<12}{'engine':<8}{'build s':>8}{'RTF':>8}{'steps/s':>9}{'scans/s':>9}"
+          f"{'RTF vs bullet':>15}")
+    for m in res['maps']:
+        base = m['runs'][0]['rtf']
+        for r in m['runs']:
+            print(f"{m['map']:<12}{r['engine']:<8}{r['build_s']:>8.2f}{r['rtf']:>8.0f}"
+                  f"{r['physics_steps_per_s']:>9.0f}{r['scans_per_s']:>9.0f}"
+                  f"{r['rtf'] / base:>14.1f}x")
+    print()
+    print('LocalNavEnv (24 sectors, 360 beams, mixed scenes), steps/s with resets')
+    print(f"{'setting':<34}{'steps/s':>9}{'episodes':>9}{'success':>8}{'vs bullet':>10}")
+    base = {r['policy']: r['steps_per_s'] for r in res['env'] if r['engine'] == 'bullet'}
+    for r in res['env']:
+        label = f"1 process, {r['engine']}, {r['policy']}"
+        print(f"{label:<34}{r['steps_per_s']:>9.0f}{r['episodes']:>9}"
+              f"{100 * r['success_rate']:>7.0f}%{r['steps_per_s'] / base[r['policy']]:>9.1f}x")
+    v = res['vector']
+    print(f"{'AsyncVectorEnv, %d processes' % v['n_envs']:<34}{v['steps_per_s']:>9.0f}")
+
+
+def main():
+    """Run both parts and print their tables."""
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    p.add_argument('--quick', action='store_true', help='a small configuration (a minute)')
+    args = p.parse_args()
+    sim_seconds = 10.0 if args.quick else 60.0
+    env_steps = 3000 if args.quick else 20000
+    res = dict(quick=args.quick, machine=platform.platform(), python=platform.python_version(),
+               maps=[], env=[])
+    total = len(MAP_NAMES) * len(ENGINES) * 5 + 5
+    with tqdm(total=total, file=sys.stderr) as bar:
+        for name in MAP_NAMES:
+            grid = OccupancyGrid.from_yaml(str(MAPS / f'{name}.yaml'))
+            t0 = time.perf_counter()
+            boxes = grid_boxes(grid, seal_radius=0.105)  # what World builds
+            merge = time.perf_counter() - t0
+            entry = dict(map=name, cells=int(grid.data.size),
+                         occupied=int(np.count_nonzero(grid.data >= 65)),
+                         blocked=int(np.count_nonzero(grid.blocked())), boxes=len(boxes),
+                         merge_s=merge, runs=[])
+            for engine in ENGINES:
+                bar.set_description(f'{name} {engine}')
+                entry['runs'].append(run_world(grid, engine, sim_seconds, bar))
+            res['maps'].append(entry)
+        for engine in ENGINES:
+            for policy in ('random', 'go_to_target'):
+                bar.set_description(f'env {engine} {policy}')
+                steps = env_steps if engine == 'planar' else env_steps // 4
+                res['env'].append(run_env(engine, policy, steps))
+                bar.update(1)
+        bar.set_description('vector env')
+        res['vector'] = run_vector(env_steps)
+        bar.update(1)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    out = RESULTS / ('sim_quick.json' if args.quick else 'sim.json')
+    out.write_text(json.dumps(res, indent=1))
+    print_tables(res)
+    print(f'\nwritten {out.relative_to(ROOT)}')
+
+
+if __name__ == '__main__':
+    main()
