@@ -31,7 +31,6 @@ CONNECTIONS = ('knn', 'prm_star')
 SAMPLERS = ('uniform', 'gaussian', 'bridge', 'passage')
 NARROW_FRACTION = 0.2  # share of the milestones a narrow-passage sampler places
 PASSAGE_WIDTH = 1.0  # [m] free width (after inflation) at or below which space is narrow
-NARROW_K_FACTOR = 2  # narrow-passage milestones try this many times k neighbours
 SAMPLER_ROUNDS = 20  # batches a rejection sampler (gaussian, bridge) may draw
 CACHE_VERSION = 1  # bump when build_prm changes what it builds for the same parameters
 
@@ -252,8 +251,8 @@ def build_prm(grid: OccupancyGrid, n_samples: int, k: int = 10, robot_radius: fl
         most ``passage_width`` is narrow; one random narrow cell per block of
         ``passage_width / 4``), ``'bridge'`` (random bridge test, Hsu et al. 2003) or
         ``'gaussian'`` (Boor et al. 1999), which place ``narrow_fraction`` of the
-        milestones in narrow space and the rest uniformly. Narrow-space milestones try
-        ``NARROW_K_FACTOR * k`` neighbours, since they see along the passage only.
+        milestones in narrow space and the rest uniformly. Narrow-space milestones are
+        also joined to their k nearest uniform milestones (see ``_candidate_edges``).
     max_edge_length : float
         Longest edge [m], > 0 (``inf``: no limit).
     allow_unknown : bool
@@ -315,9 +314,7 @@ def _build(grid, params):
     cells = np.concatenate([_uniform_free(blocked, n - len(narrow), rng), narrow])
     nodes = inflated.cell_to_world(cells - 0.5)
     k = prm_star_k(n) if params['connection'] == 'prm_star' else params['k']
-    narrow_ids = np.arange(n - len(narrow), n)
-    edges = _candidate_edges(nodes, k, params['max_edge_length'], narrow_ids,
-                             NARROW_K_FACTOR * k)
+    edges = _candidate_edges(nodes, k, params['max_edge_length'], n - len(narrow))
     ok = inflated.segments_free(nodes[edges[:, 0]], nodes[edges[:, 1]], allow_unknown)
     edges = edges[ok]
     return Roadmap(nodes, edges, _edge_lengths(nodes, edges), params)
@@ -458,7 +455,7 @@ def narrow_cells(blocked: np.ndarray, width: float) -> np.ndarray:
 
 
 def _passage(blocked, n, width, rng):
-    """Milestones in narrow cells, spread out: one random narrow cell per block first."""
+    """Up to n milestones in narrow cells, spread out: one random narrow cell per block."""
     cells = narrow_cells(blocked, width)
     if n == 0 or len(cells) == 0:
         return np.zeros((0, 2))
@@ -471,10 +468,9 @@ def _passage(blocked, n, width, rng):
     first = np.ones(len(order), dtype=bool)
     first[1:] = block[order][1:] != block[order][:-1]
     picked = cells[order[first]]
-    if len(picked) >= n:
+    # More than one milestone per block adds little: the rest of the budget goes uniform.
+    if len(picked) > n:
         picked = np.sort(rng.choice(picked, n, replace=False))
-    else:
-        picked = np.concatenate([picked, cells[rng.integers(0, len(cells), n - len(picked))]])
     return _offsets(picked, w, rng)
 
 
@@ -482,23 +478,37 @@ NARROW_SAMPLERS = {'gaussian': _gaussian, 'bridge': _bridge, 'passage': _passage
 
 
 # ---------------------------------------------------------------------- edges
-def _candidate_edges(nodes, k, max_edge_length, narrow_ids, k_narrow):
-    """Unique pairs i < j: each node with its k nearest (narrow ones: k_narrow nearest)."""
+def _candidate_edges(nodes, k, max_edge_length, n_uniform):
+    """Unique pairs i < j: every node with its k nearest; narrow ones also with uniform ones.
+
+    Milestones ``n_uniform..N-1`` come from a narrow-passage sampler. They are dense where
+    the passages are, so their k nearest are mostly each other and a passage could end up
+    a component of its own: each one also takes its k nearest *uniform* milestones, which
+    ties the passage to the open space on both of its sides.
+    """
     n = len(nodes)
     if n < 2:
         return np.zeros((0, 2), np.int64)
     tree = cKDTree(nodes)
     pairs = [_knn_pairs(tree, np.arange(n), min(k, n - 1), max_edge_length)]
-    if len(narrow_ids) and k_narrow > k:
-        pairs.append(_knn_pairs(tree, narrow_ids, min(k_narrow, n - 1), max_edge_length))
+    narrow = np.arange(n_uniform, n)
+    if len(narrow) and n_uniform > 0:
+        pairs.append(_knn_pairs(cKDTree(nodes[:n_uniform]), narrow, min(k, n_uniform),
+                                max_edge_length, points=nodes[narrow]))
     return _normalise_edges(np.concatenate(pairs), n, checked=True)
 
 
-def _knn_pairs(tree, ids, k, max_edge_length):
+def _knn_pairs(tree, ids, k, max_edge_length, points=None):
+    """Pairs (id, neighbour) to the k nearest tree points; ``points`` not in the tree."""
     n = tree.n
-    _, nbr = tree.query(tree.data[ids], k=k + 1, distance_upper_bound=max_edge_length)
+    if points is None:  # the ids are tree points: skip each one's own entry
+        _, nbr = tree.query(tree.data[ids], k=k + 1, distance_upper_bound=max_edge_length)
+        nbr = nbr[:, 1:]
+    else:
+        _, nbr = tree.query(points, k=k, distance_upper_bound=max_edge_length)
+        nbr = nbr.reshape(len(ids), k)
     i = np.repeat(ids, k)
-    j = nbr[:, 1:].ravel()
+    j = nbr.ravel()
     ok = j < n  # cKDTree marks "no neighbour within the bound" with index n
     return np.stack([i[ok], j[ok]], axis=1)
 

@@ -1,0 +1,462 @@
+"""PRM benchmark: our batched PRM against OMPL's PRM and a networkx PRM, side by side.
+
+Three parts, all in one run so that the ratios compare like with like on a busy machine:
+
+``maps``    ``../shared/maps/depot`` and ``warehouse`` at N = 1,000 / 2,000 / 5,000 / 20,000
+            milestones (k = 10, robot radius 0.2 m): build time (best of 3, from the raw
+            map, inflation included), peak memory (tracemalloc peak of the build, and the
+            peak RSS of a fresh process that loads the map and builds), query success on
+            500 random start/goal pairs in the same free region (4-connected component of
+            the inflated grid; 20 starts x 25 goals) and the roadmap path length over the
+            grid-optimal 8-connected length (no corner cutting). Side by side: OMPL's PRM
+            (``ompl.geometric.PRM``, a Python state-validity callback on the same inflated
+            grid, motion checks every cell, grown with ``growRoadmapPtc`` to the same
+            milestone count) and a plain networkx PRM in the PythonRobotics style (Python
+            loops, a per-edge stepping collision check at a quarter cell).
+``world``   the issue's 100 m x 100 m world (2000 x 2000 cells, 30% random rectangles),
+            10,000 milestones, no inflation: ours against OMPL with the Python callback
+            (target: >= 15x faster) and against OMPL with its C++ all-valid checker, which
+            is the cost of its graph building alone (target: within 1.5x).
+``narrow``  4 x 6 rooms of 5 m with 0.7 m doors (robot radius 0.2 m: 0.3 m free), a random
+            spanning tree of doors (every door is on some route), N = 2,000: query success
+            of each sampler over several generated buildings (target >= 99%), with OMPL's
+            PRM (uniform sampling) beside them.
+
+``--quick``: N = 1,000 / 2,000, 200 query pairs, 3 buildings, one repeat.
+Results go to ``benchmarks/results/prm.json`` (``prm_quick.json`` with ``--quick``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage, sparse
+from scipy.sparse import csgraph
+from scipy.spatial import cKDTree
+from tqdm import tqdm
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / 'benchmarks' / 'results'
+MAPS = ROOT.parent / 'shared' / 'maps'
+sys.path.insert(0, str(ROOT))
+
+from mdp_planner.core import maps  # noqa: E402
+from mdp_planner.core.occupancy import OccupancyGrid  # noqa: E402
+from mdp_planner.core.roadmap import SAMPLERS, Roadmap, build_prm  # noqa: E402
+
+RADIUS = 0.2  # [m] robot radius, as in config/params.yaml
+K = 10  # neighbours per milestone, every method
+SEED = 0
+_OMPL_SEEDED = []
+
+
+def fresh(grid):
+    """A copy without cached clearance / tables, so that every timed build pays for them."""
+    return OccupancyGrid(grid.data, grid.resolution, grid.origin)
+
+
+# ---------------------------------------------------------------------- anchors
+def ompl_prm(inflated, n, k=K, seed=SEED, all_valid=False):
+    """Grow OMPL's PRM to ``n`` milestones on the inflated grid; (Roadmap, build seconds)."""
+    import ompl.base as ob
+    import ompl.geometric as og
+    import ompl.util as ou
+    if not _OMPL_SEEDED:
+        ou.RNG.setSeed(seed + 1)  # OMPL takes one seed per process, before any sampler
+        ou.setLogLevel(ou.LOG_WARN)
+        _OMPL_SEEDED.append(True)
+    free = inflated.free_mask()
+    res, ox, oy = inflated.resolution, inflated.origin[0], inflated.origin[1]
+    h, w = free.shape
+    space = ob.RealVectorStateSpace(2)
+    bounds = ob.RealVectorBounds(2)
+    bounds.setLow(0, ox)
+    bounds.setHigh(0, ox + w * res)
+    bounds.setLow(1, oy)
+    bounds.setHigh(1, oy + h * res)
+    space.setBounds(bounds)
+    si = ob.SpaceInformation(space)
+    if all_valid:
+        si.setStateValidityChecker(ob.AllValidStateValidityChecker(si))
+    else:
+        rows = free.tolist()  # list lookups: the fastest a Python callback gets
+
+        def valid(state):
+            c = int((state[0] - ox) / res)
+            r = int((state[1] - oy) / res)
+            return 0 <= c < w and 0 <= r < h and rows[r][c]
+        si.setStateValidityChecker(valid)
+    si.setStateValidityCheckingResolution(res / space.getMaximumExtent())  # one cell
+    si.setup()
+    pdef = ob.ProblemDefinition(si)
+    planner = og.PRM(si)
+    planner.setProblemDefinition(pdef)
+    planner.setMaxNearestNeighbors(k)
+    planner.setup()
+    ptc = ob.PlannerTerminationCondition(lambda: planner.milestoneCount() >= n)
+    t0 = time.perf_counter()
+    planner.growRoadmapPtc(ptc)
+    seconds = time.perf_counter() - t0
+    data = ob.PlannerData(si)
+    planner.getPlannerData(data)
+    nodes = np.array([[data.getVertex(i).getState()[0], data.getVertex(i).getState()[1]]
+                      for i in range(data.numVertices())])
+    edges = [(i, j) for i in range(data.numVertices()) for j in data.getEdges(i)]
+    rm = Roadmap.from_graph(nodes, np.array(edges, np.int64).reshape(-1, 2))
+    return rm, seconds
+
+
+def networkx_prm(inflated, n, k=K, seed=SEED):
+    """A PythonRobotics-style PRM: Python loops, a per-edge stepping check, networkx."""
+    import networkx as nx
+    rng = np.random.default_rng(seed)
+    free = inflated.free_mask().tolist()
+    res, ox, oy = inflated.resolution, inflated.origin[0], inflated.origin[1]
+    h, w = inflated.height, inflated.width
+    xmin, ymin, xmax, ymax = inflated.bounds()
+    step = 0.25 * res
+
+    def is_free(x, y):
+        c, r = int((x - ox) / res), int((y - oy) / res)
+        return 0 <= c < w and 0 <= r < h and free[r][c]
+
+    def collision(x0, y0, x1, y1):
+        d = math.hypot(x1 - x0, y1 - y0)
+        steps = int(d / step) + 1
+        for i in range(steps + 1):
+            t = i / steps
+            if not is_free(x0 + t * (x1 - x0), y0 + t * (y1 - y0)):
+                return True
+        return False
+
+    t0 = time.perf_counter()
+    sx, sy = [], []
+    while len(sx) < n:
+        x, y = rng.uniform(xmin, xmax), rng.uniform(ymin, ymax)
+        if is_free(x, y):
+            sx.append(x)
+            sy.append(y)
+    tree = cKDTree(np.c_[sx, sy])
+    graph = nx.Graph()
+    graph.add_nodes_from(range(n))
+    for i in range(n):
+        dists, idx = tree.query([sx[i], sy[i]], k=k + 1)
+        for d, j in zip(dists[1:], idx[1:]):
+            j = int(j)
+            if not graph.has_edge(i, j) and not collision(sx[i], sy[i], sx[j], sy[j]):
+                graph.add_edge(i, j, weight=d)
+    seconds = time.perf_counter() - t0
+    rm = Roadmap.from_graph(np.c_[sx, sy], np.array(list(graph.edges()), np.int64).reshape(-1, 2))
+    return rm, seconds
+
+
+# ---------------------------------------------------------------------- queries
+class Queries:
+    """Start/goal pairs in one free region of the inflated grid and their grid-optimal length."""
+
+    def __init__(self, raw, starts, goals_per_start, seed=123, optimal=True):
+        self.inflated = raw.inflate(RADIUS)
+        free = self.inflated.free_mask()
+        labels, _ = ndimage.label(free)  # 4-connected regions
+        flat = labels.ravel()
+        cells = np.flatnonzero(flat)
+        rng = np.random.default_rng(seed)
+        start = cells[rng.integers(0, len(cells), starts)]
+        goal = np.empty((starts, goals_per_start), np.int64)
+        for s in range(starts):
+            same = cells[flat[cells] == flat[start[s]]]
+            goal[s] = same[rng.integers(0, len(same), goals_per_start)]
+        w = raw.width
+        to_world = self.inflated.cell_to_world
+        self.start = to_world(np.stack([start % w, start // w], axis=1))
+        self.goal = to_world(np.stack([goal.ravel() % w, goal.ravel() // w], axis=1))
+        self.goal_of = np.repeat(np.arange(starts), goals_per_start)
+        self.optimal = self._grid_lengths(free, start, goal) if optimal else None
+
+    def _grid_lengths(self, free, start, goal):
+        """8-connected shortest lengths [m]; a diagonal step needs both side cells free."""
+        h, w = free.shape
+        index = np.full(free.shape, -1, np.int64)
+        index[free] = np.arange(free.sum())
+        rows, cols, cost = [], [], []
+        for dr, dc, c in ((0, 1, 1.0), (1, 0, 1.0), (1, 1, math.sqrt(2)), (1, -1, math.sqrt(2))):
+            r0, r1 = 0, h - dr
+            c0, c1 = max(0, -dc), w - max(0, dc)
+            a = free[r0:r1, c0:c1]
+            b = free[r0 + dr:r1 + dr, c0 + dc:c1 + dc]
+            ok = a & b
+            if dr and dc:
+                ok &= free[r0 + dr:r1 + dr, c0:c1] & free[r0:r1, c0 + dc:c1 + dc]
+            rows.append(index[r0:r1, c0:c1][ok])
+            cols.append(index[r0 + dr:r1 + dr, c0 + dc:c1 + dc][ok])
+            cost.append(np.full(ok.sum(), c))
+        n = int(free.sum())
+        pairs = (np.concatenate(rows), np.concatenate(cols))
+        graph = sparse.csr_matrix((np.concatenate(cost), pairs), shape=(n, n))
+        src = index.ravel()[start]
+        dst = index.ravel()[goal]
+        out = np.empty(goal.shape)
+        for lo in range(0, len(src), 5):  # 5 sources at a time keeps memory small
+            d = csgraph.dijkstra(graph, directed=False, indices=src[lo:lo + 5])
+            out[lo:lo + 5] = np.take_along_axis(d, dst[lo:lo + 5], axis=1)
+        return out.ravel() * self.inflated.resolution
+
+    def evaluate(self, rm):
+        """(success share, median and mean path length / grid-optimal) of the pairs."""
+        points = np.concatenate([self.start, self.goal])
+        joined, ids = rm.connect(points, self.inflated, k=K)
+        s_ids, g_ids = ids[:len(self.start)], ids[len(self.start):]
+        dist = csgraph.dijkstra(joined.csr(), directed=False, indices=s_ids)
+        length = dist[self.goal_of, g_ids]
+        ok = np.isfinite(length)
+        out = {'success': float(ok.mean())}
+        if self.optimal is not None and ok.any():
+            ratio = length[ok] / np.maximum(self.optimal[ok], 1e-9)
+            out.update(ratio_median=float(np.median(ratio)), ratio_mean=float(ratio.mean()))
+        return out
+
+
+# ---------------------------------------------------------------------- ours
+def time_ours(raw, n, repeats, **kwargs):
+    """Best-of-``repeats`` build time [s] from a fresh copy of ``raw``, and the roadmap."""
+    best, rm = math.inf, None
+    for _ in range(repeats):
+        grid = fresh(raw)
+        t0 = time.perf_counter()
+        rm = build_prm(grid, n, k=K, seed=SEED, **kwargs)
+        best = min(best, time.perf_counter() - t0)
+    return rm, best
+
+
+def traced_peak_mb(raw, n, **kwargs):
+    """Peak traced memory [MB] of one build (tracemalloc; numpy buffers included)."""
+    grid = fresh(raw)
+    gc.collect()
+    tracemalloc.start()
+    build_prm(grid, n, k=K, seed=SEED, **kwargs)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return peak / 2 ** 20
+
+
+# VmHWM (peak RSS of this process image), not ru_maxrss: after fork + exec, ru_maxrss
+# starts from the size of the parent, which here is the whole benchmark.
+RSS_SCRIPT = '''
+import sys
+sys.path.insert(0, {root!r})
+from mdp_planner.core.occupancy import OccupancyGrid
+from mdp_planner.core.roadmap import build_prm
+
+
+def hwm():
+    with open('/proc/self/status') as f:
+        return next(float(x.split()[1]) / 1024 for x in f if x.startswith('VmHWM'))
+
+
+grid = OccupancyGrid.from_yaml({path!r})
+before = hwm()
+build_prm(grid, {n}, k={k}, seed=0)
+print(before, hwm())
+'''
+
+
+def process_rss_mb(path, n):
+    """Peak RSS [MB] of a fresh process: (after imports and map loading, after building)."""
+    code = RSS_SCRIPT.format(root=str(ROOT), path=str(path), n=n, k=K)
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         check=True)
+    before, after = (float(v) for v in out.stdout.split())
+    return before, after
+
+
+# ---------------------------------------------------------------------- parts
+def part_maps(cfg, bar):
+    """Real maps: build time, memory, query success and path quality, ours vs anchors."""
+    rows = []
+    for name in ('depot', 'warehouse'):
+        path = MAPS / f'{name}.yaml'
+        raw = OccupancyGrid.from_yaml(str(path))
+        queries = Queries(raw, cfg['starts'], cfg['goals'])
+        for n in cfg['sizes']:
+            bar.set_description(f'maps {name} N={n}')
+            row = {'map': name, 'n': n}
+            rm, row['ours_s'] = time_ours(raw, n, cfg['repeats'])
+            row['ours_edges'] = rm.n_edges
+            row['ours_traced_mb'] = traced_peak_mb(raw, n)
+            row['rss_before_mb'], row['rss_after_mb'] = process_rss_mb(path, n)
+            row['ours'] = queries.evaluate(rm)
+            _, row['ours_preinflated_s'] = time_ours(queries.inflated, n, cfg['repeats'],
+                                                     robot_radius=0.0)
+            orm, row['ompl_s'] = ompl_prm(queries.inflated, n)
+            row['ompl_edges'] = orm.n_edges
+            row['ompl'] = queries.evaluate(orm)
+            if n <= cfg['nx_max']:
+                nrm, row['nx_s'] = networkx_prm(queries.inflated, n)
+                row['nx_edges'] = nrm.n_edges
+                row['nx'] = queries.evaluate(nrm)
+            rows.append(row)
+            bar.update()
+    return rows
+
+
+def part_world(cfg, bar):
+    """The issue's 100 m x 100 m random-rectangle world: ours vs OMPL at equal milestones."""
+    bar.set_description('world 100 m x 100 m')
+    world = maps.random_rectangles(100.0, 100.0, 0.05, fill=0.3, seed=0)
+    n = cfg['world_n']
+    out = {'cells': list(world.data.shape), 'occupied': float((world.data == 100).mean()),
+           'n': n}
+    for sampler in ('uniform', 'passage'):
+        rm, secs = time_ours(world, n, cfg['repeats'], robot_radius=0.0, sampler=sampler)
+        out[f'ours_{sampler}_s'] = secs
+        out[f'ours_{sampler}_edges'] = rm.n_edges
+    orm, out['ompl_callback_s'] = ompl_prm(world, n)
+    out['ompl_callback_edges'] = orm.n_edges
+    # OMPL's motion checks sample points; how many of its edges fail our exact check:
+    out['ompl_edges_failing_exact_check'] = int(
+        (~world.segments_free(orm.nodes[orm.edges[:, 0]], orm.nodes[orm.edges[:, 1]])).sum())
+    arm, out['ompl_all_valid_s'] = ompl_prm(world, n, all_valid=True)
+    out['ompl_all_valid_edges'] = arm.n_edges
+    bar.update()
+    return out
+
+
+def part_narrow(cfg, bar):
+    """Rooms and 0.7 m doors: query success per sampler, OMPL's PRM beside them."""
+    rows = []
+    for seed in range(cfg['buildings']):
+        bar.set_description(f'narrow building {seed}')
+        raw = maps.rooms_and_doors(4, 6, 5.0, 0.7, 0.05, seed=seed)
+        queries = Queries(raw, cfg['starts'], cfg['goals'], seed=seed)
+        row = {'seed': seed}
+        for sampler in SAMPLERS:
+            rm, secs = time_ours(raw, 2000, 1, sampler=sampler)
+            row[sampler] = {**queries.evaluate(rm), 'seconds': secs,
+                            'components': int(len(np.unique(rm.components())))}
+        if seed < cfg['ompl_buildings']:
+            orm, secs = ompl_prm(queries.inflated, 2000)
+            row['ompl'] = {**queries.evaluate(orm), 'seconds': secs,
+                           'components': int(len(np.unique(orm.components())))}
+        rows.append(row)
+        bar.update()
+    return rows
+
+
+# ---------------------------------------------------------------------- report
+def fmt(v, spec='.3f'):
+    """Format a number, or '-' for a missing one."""
+    return '-' if v is None else format(v, spec)
+
+
+def print_tables(res):
+    """Print the table of every part that ran."""
+    if 'maps' in res:
+        print_maps(res)
+    if 'world' in res:
+        print_world(res['world'])
+    if 'narrow' in res:
+        print_narrow(res['narrow'])
+
+
+def print_maps(res):
+    """Print the real-map speed and query tables."""
+    print('PRM build, k = 10, robot radius 0.2 m (times: best of %d; ours from the raw map, '
+          'inflation included)' % res['config']['repeats'])
+    print(f"{'map':<10}{'N':>7}{'ours s':>9}{'pre-infl':>9}{'OMPL s':>9}{'OMPL/ours':>10}"
+          f"{'nx s':>9}{'nx/ours':>9}{'traced MB':>10}{'RSS MB':>8}")
+    for r in res['maps']:
+        print(f"{r['map']:<10}{r['n']:>7}{r['ours_s']:>9.3f}{r['ours_preinflated_s']:>9.3f}"
+              f"{r['ompl_s']:>9.3f}{r['ompl_s'] / r['ours_s']:>9.1f}x"
+              f"{fmt(r.get('nx_s')):>9}"
+              f"{(fmt(r['nx_s'] / r['ours_s'], '.0f') + 'x') if 'nx_s' in r else '-':>9}"
+              f"{r['ours_traced_mb']:>10.0f}{r['rss_after_mb']:>8.0f}")
+    print()
+    print('Queries: %d start/goal pairs in one free region; success and roadmap path / '
+          'grid-optimal 8-connected (median)' % (res['config']['starts'] * res['config']['goals']))
+    print(f"{'map':<10}{'N':>7}{'edges':>8}{'ours ok':>9}{'ratio':>7}{'OMPL ok':>9}{'ratio':>7}"
+          f"{'nx ok':>8}{'ratio':>7}")
+    for r in res['maps']:
+        nx_ = r.get('nx', {})
+        print(f"{r['map']:<10}{r['n']:>7}{r['ours_edges']:>8}"
+              f"{100 * r['ours']['success']:>8.1f}%{fmt(r['ours'].get('ratio_median')):>7}"
+              f"{100 * r['ompl']['success']:>8.1f}%{fmt(r['ompl'].get('ratio_median')):>7}"
+              f"{(fmt(100 * nx_['success'], '.1f') + '%') if nx_ else '-':>8}"
+              f"{fmt(nx_.get('ratio_median')):>7}")
+
+
+def print_world(w):
+    """Print the random-rectangle world comparison."""
+    print()
+    print(f"World {w['cells'][1]} x {w['cells'][0]} cells, {100 * w['occupied']:.0f}% "
+          f"rectangles, {w['n']} milestones, no inflation")
+    print(f"{'method':<34}{'s':>8}{'edges':>9}{'vs ours (uniform)':>19}")
+    base = w['ours_uniform_s']
+    for label, key in (('ours, uniform sampler', 'ours_uniform'),
+                       ('ours, passage sampler', 'ours_passage'),
+                       ('OMPL PRM, Python validity callback', 'ompl_callback'),
+                       ('OMPL PRM, C++ all-valid checker', 'ompl_all_valid')):
+        print(f"{label:<34}{w[key + '_s']:>8.3f}{w[key + '_edges']:>9}"
+              f"{w[key + '_s'] / base:>18.2f}x")
+    print(f"OMPL edges that fail the exact check: {w['ompl_edges_failing_exact_check']}")
+
+
+def print_narrow(rows):
+    """Print query success per sampler on the rooms-and-doors buildings."""
+    print()
+    print('Rooms and doors: 4 x 6 rooms of 5 m, 0.7 m doors, N = 2000, %d buildings '
+          '(query success: mean / worst)' % len(rows))
+    for key in list(SAMPLERS) + ['ompl']:
+        vals = [r[key]['success'] for r in rows if key in r]
+        if vals:
+            secs = np.median([r[key]['seconds'] for r in rows if key in r])
+            label = 'OMPL PRM (uniform)' if key == 'ompl' else f'ours, {key}'
+            print(f"{label:<22}{100 * np.mean(vals):>7.1f}% {100 * np.min(vals):>6.1f}%"
+                  f"   ({len(vals)} buildings, {secs:.3f} s per build)")
+
+
+def main():
+    """Run the benchmark parts and print their tables."""
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    p.add_argument('--quick', action='store_true', help='small configuration (a minute or two)')
+    p.add_argument('--parts', nargs='*', default=['maps', 'world', 'narrow'],
+                   help='parts to run (maps world narrow)')
+    args = p.parse_args()
+    if args.quick:
+        cfg = dict(sizes=[1000, 2000], starts=10, goals=20, repeats=1, nx_max=2000,
+                   world_n=10000, buildings=3, ompl_buildings=1)
+    else:
+        cfg = dict(sizes=[1000, 2000, 5000, 20000], starts=20, goals=25, repeats=3,
+                   nx_max=20000, world_n=10000, buildings=10, ompl_buildings=3)
+    res = {'config': {**cfg, 'quick': args.quick, 'k': K, 'robot_radius': RADIUS},
+           'machine': {'python': platform.python_version(), 'numpy': np.__version__,
+                       'cpus': os.cpu_count(), 'load_avg_start': list(os.getloadavg())}}
+    total = (2 * len(cfg['sizes']) * ('maps' in args.parts) + ('world' in args.parts)
+             + cfg['buildings'] * ('narrow' in args.parts))
+    with tqdm(total=total, file=sys.stderr) as bar:
+        if 'maps' in args.parts:
+            res['maps'] = part_maps(cfg, bar)
+        if 'world' in args.parts:
+            res['world'] = part_world(cfg, bar)
+        if 'narrow' in args.parts:
+            res['narrow'] = part_narrow(cfg, bar)
+    res['machine']['load_avg_end'] = list(os.getloadavg())
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    out = RESULTS / ('prm_quick.json' if args.quick else 'prm.json')
+    out.write_text(json.dumps(res, indent=1))
+    print_tables(res)
+    print(f'\nwritten {out.relative_to(ROOT)}')
+
+
+if __name__ == '__main__':
+    main()
