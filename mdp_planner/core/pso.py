@@ -1,0 +1,95 @@
+"""Particle swarm optimisation (Kennedy & Eberhart 1995), vectorised over the swarm.
+
+Global-best PSO with the constriction weights of Clerc & Kennedy 2002 written as inertia
+form (``w = 0.7298``, ``c1 = c2 = 1.49618``): per particle i and dimension d,
+
+    v <- w v + c1 r1 (p_best - x) + c2 r2 (g_best - x),   x <- clip(x + v, low, high)
+
+with r1, r2 ~ U(0, 1) drawn per particle and dimension. The objective is called once per
+iteration on the whole (P, D) swarm, so ``iters`` iterations cost ``iters * P``
+evaluations (the same count as pyswarms' ``GlobalBestPSO.optimize(f, iters)``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+W = 0.7298        # inertia weight (Clerc-Kennedy constriction chi)
+C1 = 1.49618      # cognitive coefficient (chi * 2.05)
+C2 = 1.49618      # social coefficient (chi * 2.05)
+V_MAX = 0.5       # velocity limit per dimension as a fraction of the bound width
+
+
+def minimize(f, bounds, n_particles: int = 30, iters: int = 100, seed: int = 0,
+             w: float = W, c1: float = C1, c2: float = C2, x0=None,
+             v_max: float = V_MAX):
+    """Minimise ``f`` over the box ``bounds`` with a global-best particle swarm.
+
+    Parameters
+    ----------
+    f : callable
+        ``f(X) -> (P,)`` costs of a (P, D) batch of positions.
+    bounds : (low, high)
+        Two arrays of D values (or scalars with ``x0`` giving D), ``low < high``.
+    n_particles, iters : int
+        Swarm size P and number of iterations (each evaluates the whole swarm once).
+    seed : int
+        Seed of ``np.random.default_rng``; same seed, same result.
+    w, c1, c2 : float
+        Inertia, cognitive and social weights.
+    x0 : (D,) array, optional
+        A known position placed as particle 0 (the result is then never worse than it).
+    v_max : float
+        Velocity clamp per dimension, fraction of ``high - low``.
+
+    Returns
+    -------
+    (x_best (D,), f_best float, history (iters,))
+        The best position, its cost and the best cost after each iteration.
+
+    """
+    low, high = (np.asarray(b, dtype=np.float64) for b in bounds)
+    if x0 is not None:
+        x0 = np.asarray(x0, dtype=np.float64).reshape(-1)
+        low = np.broadcast_to(low, x0.shape).copy()
+        high = np.broadcast_to(high, x0.shape).copy()
+    low, high = np.atleast_1d(low), np.atleast_1d(high)
+    if low.shape != high.shape or np.any(~(high > low)):
+        raise ValueError('bounds must be (low, high) with low < high in every dimension')
+    n_particles, iters = int(n_particles), int(iters)
+    if n_particles < 1 or iters < 1:
+        raise ValueError('n_particles and iters must be >= 1')
+    rng = np.random.default_rng(seed)
+    dim = len(low)
+    width = high - low
+    vlim = v_max * width
+    x = low + rng.random((n_particles, dim)) * width
+    if x0 is not None:
+        x[0] = np.clip(x0, low, high)
+    v = (rng.random((n_particles, dim)) * 2.0 - 1.0) * vlim
+    p_best = x.copy()
+    p_cost = np.full(n_particles, np.inf)
+    g_best = x[0].copy()
+    g_cost = np.inf
+    history = np.empty(iters)
+    for it in range(iters):
+        cost = np.asarray(f(x), dtype=np.float64).reshape(n_particles)
+        better = cost < p_cost
+        p_best[better] = x[better]
+        p_cost[better] = cost[better]
+        j = int(np.argmin(p_cost))
+        if p_cost[j] < g_cost:
+            g_cost = float(p_cost[j])
+            g_best = p_best[j].copy()
+        history[it] = g_cost
+        if it == iters - 1:
+            break
+        r1 = rng.random((n_particles, dim))
+        r2 = rng.random((n_particles, dim))
+        v = w * v + c1 * r1 * (p_best - x) + c2 * r2 * (g_best - x)
+        np.clip(v, -vlim, vlim, out=v)
+        x = x + v
+        out = (x < low) | (x > high)
+        np.clip(x, low, high, out=x)
+        v[out] = 0.0  # absorbing walls: a particle that hit the box stops along that axis
+    return g_best, g_cost, history
