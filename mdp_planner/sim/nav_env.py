@@ -3,7 +3,16 @@
 The robot, lidar and motion are :class:`~mdp_planner.sim.world.World`'s (same
 kinematics, limits, contact handling and lidar geometry as ``sim_node``), run on the
 ``planar`` geometry engine: exact numpy ray/box and circle/box queries on the same merged
-boxes, several times faster than pybullet's ``rayTestBatch`` for a 360-beam scan.
+boxes, 6-7 times faster than pybullet's ``rayTestBatch`` here (``benchmarks/sim.py``);
+``engine='bullet'`` trains on pybullet instead. The physics step is 0.02 s by default
+(sim_node: 0.01 s); only the acceleration ramps are resolved more coarsely.
+
+On a robot, build the same observation from a LaserScan ``scan`` and odometry::
+
+    angles = scan.angle_min + scan.angle_increment * np.arange(len(scan.ranges))
+    binner = SectorBinner(angles, 24, scan.range_max, scan.range_min)  # once
+    obs = build_observation(scan.ranges, angles, target_in_base_frame, v, omega,
+                            binner=binner)
 
 Observation (float32, shape ``(n_sectors + 5,)``), built by :func:`build_observation`,
 which the controller node calls on a real LaserScan and odometry:

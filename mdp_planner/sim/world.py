@@ -151,17 +151,20 @@ def grid_boxes(grid: OccupancyGrid, allow_unknown: bool = False, border: bool = 
     reaches into them, so filling them changes nothing but the box count.
     """
     blocked = grid.blocked(allow_unknown)
-    if border:
-        blocked = np.pad(blocked, 1, constant_values=True)
     if seal_radius > 0.0 and blocked.any():
         labels, n = ndimage.label(~blocked)
         if n:
-            clearance = ndimage.distance_transform_edt(~blocked) * grid.resolution
-            widest = ndimage.maximum(clearance, labels, index=np.arange(1, n + 1))
+            # The grid's cached clearance ignores the map edge: it can only overrate a
+            # pocket's width, so no pocket the robot fits in is ever sealed.
+            widest = np.zeros(n + 1)
+            np.maximum.at(widest, labels.ravel(), grid.clearance(allow_unknown).ravel())
             # A disc centred anywhere in a cell is within 0.21 cells of fitting at its
             # centre; 0.25 cells of margin keeps every pocket the robot could be in.
-            sealed = np.concatenate([[False], widest < seal_radius - 0.25 * grid.resolution])
+            sealed = widest < seal_radius - 0.25 * grid.resolution
+            sealed[0] = False
             blocked = blocked | sealed[labels]
+    if border:
+        blocked = np.pad(blocked, 1, constant_values=True)
     free = ~blocked
     required = blocked & ndimage.binary_dilation(free, structure=np.ones((3, 3), bool))
     rects = merge_rectangles(blocked, required).astype(np.float64)
@@ -264,10 +267,12 @@ class PlanarEngine:
         lx, ly, hx, hy = lx[near], ly[near], self._hx[near], self._hy[near]
         # Angles of the four corners seen from (x, y), relative to the centre's direction
         # (box frame: the box's own yaw is added back after).
-        xs = np.stack([-hx - lx, hx - lx], axis=1)
-        ys = np.stack([-hy - ly, hy - ly], axis=1)
+        xs = np.empty((len(near), 1, 2))
+        ys = np.empty((len(near), 2, 1))
+        xs[:, 0, 0], xs[:, 0, 1] = -hx - lx, hx - lx
+        ys[:, 0, 0], ys[:, 1, 0] = -hy - ly, hy - ly
         centre = np.arctan2(-ly, -lx)
-        rel = np.arctan2(ys[:, :, None], xs[:, None, :]).reshape(-1, 4) - centre[:, None]
+        rel = np.arctan2(ys, xs).reshape(-1, 4) - centre[:, None]
         rel = (rel + np.pi) % TWO_PI - np.pi
         base = centre - angle0
         if not self._aligned:
