@@ -580,7 +580,10 @@ class World:
         return self.v, self.omega
 
     def clearance(self) -> float:
-        """Distance [m] from the robot's surface to the nearest box (negative: overlapping)."""
+        """Distance [m] from the robot's surface to the nearest box (negative: overlapping).
+
+        The bullet engine reports at most its query distance (``BulletEngine.QUERY``).
+        """
         if self._clearance is None:
             self._clearance = self._bound = self._engine.signed_distance(self.x, self.y)
         return self._clearance
