@@ -1,0 +1,161 @@
+"""Tabular Q-learning: Taxi-v4 to the optimal policy, the SB3-style API, route envs."""
+
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from mdp_planner.core.mdp import value_iteration
+from mdp_planner.core.qlearning import QLearning, linear_schedule, toy_text_mdp
+from mdp_planner.core.roadmap import Roadmap
+from mdp_planner.core.route_mdp import RouteEnv, RouteMDP
+
+EVAL_SEEDS = range(10_000, 11_000)
+
+
+def greedy_returns(env, act, seeds):
+    """Return of each seeded episode under ``act(obs)``, played in the real env."""
+    out = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        total, done = 0.0, False
+        while not done:
+            obs, r, terminated, truncated, _ = env.step(act(obs))
+            total += r
+            done = terminated or truncated
+        out.append(total)
+    return np.array(out)
+
+
+def taxi_agent(seed, **kw):
+    args = dict(learning_rate=1.0, gamma=0.99, exploration_initial_eps=0.0,
+                exploration_final_eps=0.0, q_init=20.0, planning_steps=50, seed=seed)
+    args.update(kw)
+    return QLearning(gym.make('Taxi-v4'), **args)
+
+
+def stop_after_episodes(n):
+    return lambda locals_, globals_: locals_['self'].num_episodes < n
+
+
+def test_taxi_reaches_the_optimal_policy_within_600_episodes():
+    # Optimistic values (20 = the best reward) with alpha = 1 and Dyna-Q replays; the issue's
+    # target is <= 1000 episodes, measured here at 83-174 over ten seeds.
+    env = gym.make('Taxi-v4')
+    mdp, n = toy_text_mdp(env, gamma=0.99)
+    optimal = value_iteration(mdp, tol=1e-9).policy[:n]
+    agent = taxi_agent(seed=0)
+    t0 = time.perf_counter()
+    agent.learn(60_000, callback=stop_after_episodes(600))
+    elapsed = time.perf_counter() - t0
+    assert agent.num_episodes <= 600 and elapsed < 10.0
+    best = greedy_returns(env, lambda s: int(optimal[s]), EVAL_SEEDS)
+    learned = greedy_returns(env, lambda s: agent.predict(s)[0], EVAL_SEEDS)
+    assert learned.mean() == pytest.approx(best.mean(), abs=1e-12)
+    np.testing.assert_array_equal(learned, best)
+
+
+def test_plain_q_learning_is_much_slower_on_taxi():
+    # Same budget without the planning replays: not yet optimal (this is what Dyna buys).
+    env = gym.make('Taxi-v4')
+    mdp, n = toy_text_mdp(env, gamma=0.99)
+    optimal = value_iteration(mdp, tol=1e-9).policy[:n]
+    best = greedy_returns(env, lambda s: int(optimal[s]), range(200))
+    agent = taxi_agent(seed=0, planning_steps=0)
+    agent.learn(60_000, callback=stop_after_episodes(200))
+    learned = greedy_returns(env, lambda s: agent.predict(s)[0], range(200))
+    assert learned.mean() < best.mean()
+
+
+def test_predict_save_load_round_trip(tmp_path):
+    agent = taxi_agent(seed=1)
+    agent.learn(3000)
+    path = tmp_path / 'taxi.npz'
+    agent.save(path)
+    again = QLearning.load(path)
+    obs = np.arange(500)
+    a1, state = agent.predict(obs, deterministic=True)
+    a2, _ = again.predict(obs, deterministic=True)
+    assert state is None and a1.shape == (500,)
+    np.testing.assert_array_equal(a1, a2)
+    np.testing.assert_array_equal(agent.q_table, again.q_table)
+    assert isinstance(agent.predict(3)[0], int)
+    with pytest.raises(ValueError, match='no env'):
+        again.learn(10)
+    again.set_env(gym.make('Taxi-v4'))
+    again.learn(10)
+    assert again.num_timesteps == 10
+
+
+def test_callbacks_stop_training_sb3_style():
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class StopAt(BaseCallback):
+        def _on_step(self):
+            return self.n_calls < 123
+
+    agent = taxi_agent(seed=2)
+    agent.learn(1000, callback=StopAt())
+    assert agent.num_timesteps == 123
+    agent = taxi_agent(seed=2)
+    agent.learn(1000, callback=lambda locals_, globals_: locals_['step'] < 41)
+    assert agent.num_timesteps == 42
+
+
+def test_schedules_and_exploration():
+    s = linear_schedule(1.0, 0.1, 0.5)
+    assert s(1.0) == 1.0 and s(0.75) == pytest.approx(0.55) and s(0.2) == 0.1
+    agent = QLearning(gym.make('Taxi-v4'), learning_rate=linear_schedule(0.5, 0.1),
+                      exploration_initial_eps=1.0, exploration_final_eps=0.05,
+                      exploration_fraction=0.5, seed=3)
+    agent.learn(2000)
+    assert agent.exploration_rate == pytest.approx(0.05)
+    assert np.isfinite(agent.q_table).all()
+
+
+def test_frozen_lake_deterministic_is_solved():
+    env = gym.make('FrozenLake-v1', is_slippery=False)
+    agent = QLearning(env, learning_rate=1.0, gamma=0.95, exploration_initial_eps=0.0,
+                      exploration_final_eps=0.0, q_init=1.0, seed=0)
+    agent.learn(3000)
+    returns = greedy_returns(env, lambda s: agent.predict(s)[0], range(5))
+    assert returns.min() == 1.0
+
+
+def test_same_seed_same_q_table():
+    a, b = taxi_agent(seed=7), taxi_agent(seed=7)
+    a.learn(2000)
+    b.learn(2000)
+    np.testing.assert_array_equal(a.q_table, b.q_table)
+
+
+def test_non_discrete_spaces_are_refused():
+    with pytest.raises(TypeError, match='Discrete'):
+        QLearning(gym.make('CartPole-v1'))
+
+
+def two_route_roadmap():
+    """Start 0, goal 3: a short road 0-1-3 and a longer one 0-2-3."""
+    nodes = np.array([[0.0, 0.0], [2.0, 0.5], [2.0, -2.0], [4.0, 0.0]])
+    return Roadmap.from_graph(nodes, [(0, 1), (1, 3), (0, 2), (2, 3)])
+
+
+def test_q_learning_on_a_route_env_finds_the_mdp_policy():
+    rm = two_route_roadmap()
+    success = np.ones(rm.n_edges)
+    e = int(np.flatnonzero((rm.edges == [1, 3]).all(axis=1))[0])
+    success[e] = 0.3                       # the short road is often blocked
+    route = RouteMDP(rm, 3, success=success, nominal_speed=1.0, failure_cost=5.0)
+    route.solve()
+    env = RouteEnv(route, start=0)
+    agent = QLearning(env, learning_rate=linear_schedule(0.5, 0.05), gamma=1.0,
+                      exploration_initial_eps=0.5, exploration_final_eps=0.05,
+                      q_init=route.optimistic_q(), seed=0)
+    agent.learn(20_000)
+    # Only valid slots are ever greedy, and the learned route is the MDP's.
+    assert route.action_mask[np.arange(4), agent.greedy_policy()].all()
+    learned = route.most_likely_route(0, policy=agent.greedy_policy())
+    np.testing.assert_array_equal(learned, route.most_likely_route(0))
+    np.testing.assert_array_equal(learned, [0, 2, 3])
+    assert -agent.q_table[0].max() == pytest.approx(route.expected_time(0), rel=0.05)
