@@ -1,0 +1,325 @@
+"""Route choice on a roadmap as a Markov decision process (a stochastic shortest path).
+
+States are roadmap nodes; in node ``u`` the action ``u -> v`` (one per incident edge,
+padded to the maximum degree and masked) succeeds with the edge's probability ``p_uv``:
+the robot reaches ``v`` after ``length / nominal_speed`` seconds. It fails with ``1 -
+p_uv``: the robot finds the edge blocked and is back at ``u``, having lost the edge's
+``failure_cost`` seconds. The goal is absorbing. Rewards are negative times (the
+pymdptoolbox convention of :mod:`mdp_planner.core.mdp`), so ``-V[u]`` is the expected time
+[s] from ``u`` to the goal when ``gamma == 1``, the default.
+
+Value iteration starts from the Dijkstra shortest-path tree to the goal: ``-dist / speed``
+is the value with every edge open, a bound that the true value can only be below, so the
+first sweep is already the exact answer when every ``p == 1``. Edges with ``p == 0`` are
+treated as absent. Nodes that cannot reach the goal get a single masked self loop and are
+reported as unreachable (``expected_time == inf``, empty route).
+
+:class:`RouteEnv` is the same model as a gymnasium env (observation = node, action = the
+neighbour slot), for learning the route policy from experience with
+:class:`mdp_planner.core.qlearning.QLearning`.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import gymnasium as gym
+import numpy as np
+from scipy import sparse
+from scipy.sparse import csgraph
+
+from mdp_planner.core.mdp import MDP, Solution, policy_iteration, value_iteration
+
+NOMINAL_SPEED = 0.22   # [m/s] TurtleBot3 Burger top speed
+SOLVERS = ('value_iteration', 'policy_iteration')
+
+
+class RouteMDP:
+    """The route MDP of a roadmap toward one goal node.
+
+    Parameters
+    ----------
+    roadmap : Roadmap
+        Nodes (N, 2) [m], undirected edges (E, 2), lengths (E,) [m].
+    goal : int
+        Goal node index.
+    success : float or (E,) array_like
+        Probability that an attempt to traverse each edge gets through.
+    nominal_speed : float
+        [m/s]; an edge takes ``length / nominal_speed`` seconds.
+    failure_cost : float or (E,) array_like, optional
+        Seconds lost when an edge turns out blocked (default: the edge's own travel time,
+        i.e. driving half way in and back).
+    gamma : float
+        Discount; 1.0 (default) makes ``-V`` the expected time to the goal.
+
+    """
+
+    def __init__(self, roadmap, goal: int, success=1.0, nominal_speed: float = NOMINAL_SPEED,
+                 failure_cost=None, gamma: float = 1.0):
+        self.roadmap = roadmap
+        n, n_edges = roadmap.n_nodes, roadmap.n_edges
+        if not 0 <= int(goal) < n:
+            raise ValueError(f'goal node {goal} is not in the roadmap (0..{n - 1})')
+        if not nominal_speed > 0.0:
+            raise ValueError(f'nominal_speed must be > 0, got {nominal_speed}')
+        self.goal = int(goal)
+        self.nominal_speed = float(nominal_speed)
+        self.gamma = float(gamma)
+        self.success = np.broadcast_to(np.asarray(success, dtype=np.float64),
+                                       (n_edges,)).copy()
+        if np.any(~np.isfinite(self.success)) or np.any(self.success < 0.0) \
+                or np.any(self.success > 1.0):
+            raise ValueError('success probabilities must lie in [0, 1]')
+        self.edge_time = roadmap.lengths / self.nominal_speed
+        cost = self.edge_time if failure_cost is None else failure_cost
+        self.failure_cost = np.broadcast_to(np.asarray(cost, dtype=np.float64),
+                                            (n_edges,)).copy()
+        if np.any(self.failure_cost < 0.0) or not np.isfinite(self.failure_cost).all():
+            raise ValueError('failure_cost must be finite and >= 0')
+        self._build_actions()
+        self._dijkstra()
+        self._build_mdp()
+        self.solution: Optional[Solution] = None
+        self.V = self.lower_bound_values()
+        self.policy = self.shortest_path_policy()
+
+    # ------------------------------------------------------------------ structure
+    def _build_actions(self):
+        """Neighbour table (N, D): slot k of node u is its k-th incident edge (CSR order)."""
+        rm = self.roadmap
+        n = rm.n_nodes
+        u = np.concatenate([rm.edges[:, 0], rm.edges[:, 1]])
+        v = np.concatenate([rm.edges[:, 1], rm.edges[:, 0]])
+        e = np.concatenate([np.arange(rm.n_edges), np.arange(rm.n_edges)])
+        order = np.lexsort((v, u))
+        u, v, e = u[order], v[order], e[order]
+        degree = np.bincount(u, minlength=n)
+        start = np.concatenate([[0], np.cumsum(degree)[:-1]])
+        slot = np.arange(len(u)) - start[u]
+        self.max_degree = d = max(1, int(degree.max(initial=0)))
+        self.neighbors = np.full((n, d), -1, dtype=np.int64)
+        self.neighbor_edge = np.full((n, d), -1, dtype=np.int64)
+        self.neighbors[u, slot] = v
+        self.neighbor_edge[u, slot] = e
+
+    def _dijkstra(self):
+        """Shortest distances [m] to the goal over edges with ``p > 0``, and the tree."""
+        rm = self.roadmap
+        open_ = self.success > 0.0
+        i, j = rm.edges[open_, 0], rm.edges[open_, 1]
+        w = rm.lengths[open_]
+        # A zero-length edge would vanish from a sparse matrix: keep it with a tiny weight.
+        w = np.where(w > 0.0, w, 1e-12)
+        graph = sparse.csr_matrix((np.concatenate([w, w]),
+                                   (np.concatenate([i, j]), np.concatenate([j, i]))),
+                                  shape=(rm.n_nodes, rm.n_nodes))
+        dist, pred = csgraph.dijkstra(graph, directed=False, indices=self.goal,
+                                      return_predecessors=True)
+        self.distance = dist                       # [m]
+        self.tree_next = pred.astype(np.int64)     # next node toward the goal, -9999 none
+        self.reachable = np.isfinite(dist)
+
+    def _build_mdp(self):
+        n, d = self.neighbors.shape
+        valid = (self.neighbors >= 0)
+        edge = np.where(valid, self.neighbor_edge, 0)
+        p = np.where(valid, self.success[edge], 0.0)
+        valid &= (p > 0.0) & self.reachable[:, None]
+        valid[self.goal] = False
+        stay = ~valid.any(axis=1)            # goal, unreachable and isolated nodes
+        valid[stay, 0] = True                # their one action: stay put, reward 0
+        self.action_mask = valid
+        move = valid & ~stay[:, None]
+        t = self.edge_time[edge]
+        f = self.failure_cost[edge]
+        R = np.where(move, -(p * t + (1.0 - p) * f), 0.0)
+        rows = np.arange(n)
+        P = []
+        for k in range(d):
+            m = move[:, k]
+            succ = np.where(m, p[:, k], 0.0)
+            to = np.where(m, self.neighbors[:, k], rows)
+            data = np.concatenate([succ, 1.0 - succ])
+            P.append(sparse.csr_matrix(
+                (data, (np.concatenate([rows, rows]), np.concatenate([to, rows]))),
+                shape=(n, n)))
+        self.mdp = MDP(P, R, self.gamma, mask=valid)
+
+    # ------------------------------------------------------------------ bounds and trees
+    def lower_bound_values(self) -> np.ndarray:
+        """(N,) ``-dist / speed``: the value with every edge open (0 where unreachable)."""
+        return np.where(self.reachable, -self.distance / self.nominal_speed, 0.0)
+
+    def shortest_path_policy(self) -> np.ndarray:
+        """(N,) action following the Dijkstra tree (slot 0 where there is none)."""
+        nxt = self.tree_next
+        hit = (self.neighbors == nxt[:, None]) & (nxt[:, None] >= 0) & self.action_mask
+        policy = hit.argmax(axis=1)
+        policy[~hit.any(axis=1)] = 0
+        return policy
+
+    def optimistic_q(self) -> np.ndarray:
+        """(N, D) ``Q`` with every edge open: ``-(t_uv + dist_v / speed)``; an upper bound."""
+        v = np.where(self.neighbors >= 0, self.neighbors, 0)
+        t = self.edge_time[np.where(self.neighbor_edge >= 0, self.neighbor_edge, 0)]
+        q = -(t + np.where(self.reachable[v], self.distance[v], 0.0) / self.nominal_speed)
+        q[self.goal] = 0.0
+        q[~self.reachable] = 0.0
+        return np.where(self.action_mask, q, -np.inf)
+
+    # ------------------------------------------------------------------ solving
+    def solve(self, method: str = 'value_iteration', tol: float = 1e-6, V0=None,
+              max_iter: int = 100_000) -> Solution:
+        """Solve the MDP; stores and returns the :class:`Solution`.
+
+        ``V0`` warm-starts value iteration (default: the Dijkstra bound); policy iteration
+        starts from the Dijkstra tree policy, which is proper whenever every ``p > 0``.
+        """
+        if method == 'value_iteration':
+            V0 = self.lower_bound_values() if V0 is None else np.asarray(V0, np.float64)
+            V0 = np.where(self.reachable & np.isfinite(V0), V0, 0.0)
+            sol = value_iteration(self.mdp, tol=tol, V0=V0, max_iter=max_iter)
+        elif method == 'policy_iteration':
+            sol = policy_iteration(self.mdp, policy0=self.shortest_path_policy(),
+                                   max_iter=max_iter, method='direct')
+        else:
+            raise ValueError(f'method must be one of {SOLVERS}, got {method!r}')
+        self.solution = sol
+        self.V = sol.V
+        self.policy = sol.policy
+        return sol
+
+    def set_policy(self, policy, V=None):
+        """Adopt a policy from elsewhere (a Q-learning greedy policy), and its values."""
+        self.policy = np.asarray(policy, dtype=np.int64).reshape(self.roadmap.n_nodes)
+        if V is not None:
+            self.V = np.asarray(V, dtype=np.float64)
+
+    # ------------------------------------------------------------------ reading the answer
+    def expected_time(self, node: Optional[int] = None):
+        """Expected time [s] to the goal (``-V``; inf where unreachable), of one node or all."""
+        t = np.where(self.reachable, -self.V, np.inf)
+        return t if node is None else float(t[int(node)])
+
+    def most_likely_route(self, start: int, policy=None) -> np.ndarray:
+        """Nodes from ``start`` to the goal when every attempt of the policy succeeds.
+
+        Empty when the goal cannot be reached; stops before repeating a node (a policy
+        that cycles, e.g. an untrained Q-table).
+        """
+        start = int(start)
+        policy = self.policy if policy is None else np.asarray(policy, dtype=np.int64)
+        if not self.reachable[start]:
+            return np.zeros(0, dtype=np.int64)
+        route, seen, u = [start], {start}, start
+        while u != self.goal:
+            v = int(self.neighbors[u, policy[u]])
+            if v < 0 or not self.action_mask[u, policy[u]] or v in seen:
+                break
+            route.append(v)
+            seen.add(v)
+            u = v
+        return np.array(route, dtype=np.int64)
+
+    def shortest_route(self, start: int) -> np.ndarray:
+        """Dijkstra route (nodes) from ``start`` to the goal over edges with ``p > 0``."""
+        start = int(start)
+        if not self.reachable[start]:
+            return np.zeros(0, dtype=np.int64)
+        route = [start]
+        while route[-1] != self.goal:
+            route.append(int(self.tree_next[route[-1]]))
+        return np.array(route, dtype=np.int64)
+
+    def route_edges(self, route) -> np.ndarray:
+        """(len(route) - 1,) edge index of each hop of a node route (-1 if not an edge)."""
+        route = np.asarray(route, dtype=np.int64)
+        if len(route) < 2:
+            return np.zeros(0, dtype=np.int64)
+        u, v = route[:-1], route[1:]
+        hit = self.neighbors[u] == v[:, None]
+        slot = hit.argmax(axis=1)
+        return np.where(hit.any(axis=1), self.neighbor_edge[u, slot], -1)
+
+    def route_time(self, route) -> float:
+        """Expected time [s] to drive a fixed node route, retrying each edge until it opens.
+
+        Each hop costs ``t + (1 - p) / p * failure_cost`` (a geometric number of failed
+        tries); inf if a hop is not an edge or has ``p == 0``.
+        """
+        e = self.route_edges(route)
+        if np.any(e < 0):
+            return np.inf
+        p = self.success[e]
+        if np.any(p <= 0.0):
+            return np.inf
+        return float(np.sum(self.edge_time[e] + (1.0 - p) / p * self.failure_cost[e]))
+
+
+def should_switch(current_time: float, candidate_time: float, margin: float) -> bool:
+    """Hysteresis: leave the current route only for one faster by more than ``margin``.
+
+    ``margin`` is relative (0.1: the candidate must save more than 10 % of its own time),
+    so two near-equal routes never make the robot flip-flop (Nav2 #2381).
+    """
+    if not np.isfinite(candidate_time):
+        return False
+    return bool(current_time > (1.0 + margin) * candidate_time)
+
+
+# ---------------------------------------------------------------------- gymnasium env
+class RouteEnv(gym.Env):
+    """Gymnasium env over a :class:`RouteMDP`: learn the route policy by driving it.
+
+    Observation: the current node (``Discrete(N)``). Action: the neighbour slot
+    (``Discrete(D)``); ``action_mask`` (N, D) says which exist, and an unavailable action
+    leaves the robot where it is at the cost of the longest edge. Reward: minus the
+    seconds spent. An episode starts at ``start`` (or a node drawn uniformly from those
+    that reach the goal, or ``options={'start': node}``) and terminates at the goal;
+    it is truncated after ``max_episode_steps``.
+    """
+
+    metadata = {'render_modes': []}
+
+    def __init__(self, route: RouteMDP, start: Optional[int] = None,
+                 max_episode_steps: Optional[int] = None):
+        self.route = route
+        n, d = route.neighbors.shape
+        self.observation_space = gym.spaces.Discrete(n)
+        self.action_space = gym.spaces.Discrete(d)
+        self.action_mask = route.action_mask.copy()
+        self.start = start
+        self.max_episode_steps = int(max_episode_steps or 4 * n + 10)
+        self._starts = np.flatnonzero(route.reachable & (np.arange(n) != route.goal))
+        if len(self._starts) == 0:
+            self._starts = np.array([route.goal])
+        self._invalid_cost = float(route.edge_time.max(initial=1.0))
+        self.state = route.goal
+        self._steps = 0
+
+    def reset(self, *, seed=None, options=None):
+        """Start an episode; returns ``(node, info)``."""
+        super().reset(seed=seed)
+        start = (options or {}).get('start', self.start)
+        self.state = int(self.np_random.choice(self._starts)) if start is None else int(start)
+        self._steps = 0
+        return self.state, {}
+
+    def step(self, action):
+        """Try to move along neighbour slot ``action``; returns the gymnasium 5-tuple."""
+        r = self.route
+        u, a = self.state, int(action)
+        self._steps += 1
+        if not self.action_mask[u, a] or u == r.goal:
+            reward = 0.0 if u == r.goal else -self._invalid_cost
+        else:
+            e = r.neighbor_edge[u, a]
+            if self.np_random.random() < r.success[e]:
+                self.state = int(r.neighbors[u, a])
+                reward = -float(r.edge_time[e])
+            else:
+                reward = -float(r.failure_cost[e])
+        terminated = self.state == r.goal
+        truncated = not terminated and self._steps >= self.max_episode_steps
+        return self.state, reward, terminated, truncated, {}
