@@ -1,0 +1,190 @@
+"""Per-edge beliefs that a roadmap edge is open, and the scan test that lowers them.
+
+Each edge ``e`` keeps a Beta(alpha_e, beta_e) posterior over the probability that driving
+along it gets through. The prior is Beta(s p0, s (1 - p0)): mean ``p0`` (a constant, or the
+seed's logistic model of :func:`mdp_planner.core.mdp.logistic_prior`), strength ``s``
+pseudo-observations. A laser scan that shows an obstacle across the edge adds to beta, a
+traversal adds to alpha, and both evidence counts decay back toward the prior with a
+half-life, because a closed door or a parked cart does not stay forever:
+
+    alpha(t) = alpha_0 + (alpha(t0) - alpha_0) 2^(-(t - t0) / half_life)       (same for beta)
+
+The scan test is plain geometry in the map frame: beams with a return (finite, within
+``[range_min, range_max]``; ``inf`` means no return and is legal, REP 117) become points,
+and an edge counts as blocked when at least ``min_hits`` of them lie within ``distance`` of
+the segment. Roadmap edges keep the robot radius from every wall of the map, so a return
+that close to an edge is something the map does not have.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import numpy as np
+
+
+class EdgeBeliefs:
+    """Beta beliefs over the success probability of every roadmap edge.
+
+    Parameters
+    ----------
+    prior : float or (E,) array_like
+        Prior mean success probability per edge, in (0, 1).
+    n_edges : int, optional
+        Number of edges when ``prior`` is a scalar.
+    strength : float
+        Prior pseudo-observations ``alpha_0 + beta_0``.
+    half_life : float
+        [s] time for evidence to decay half way back to the prior.
+    max_evidence : float
+        Cap on the evidence (pseudo-observations) beyond the prior, per count, so a robot
+        parked in front of a blocker for an hour does not need days to forget it.
+    now : float
+        [s] clock of the prior (any monotonic clock; sim time works).
+
+    """
+
+    def __init__(self, prior, n_edges: Optional[int] = None, strength: float = 10.0,
+                 half_life: float = 300.0, max_evidence: float = 50.0, now: float = 0.0):
+        prior = np.asarray(prior, dtype=np.float64)
+        if prior.ndim == 0:
+            if n_edges is None:
+                raise ValueError('a scalar prior needs n_edges')
+            prior = np.full(int(n_edges), float(prior))
+        if np.any(~(prior > 0.0)) or np.any(~(prior < 1.0)):
+            raise ValueError('prior success probabilities must lie strictly in (0, 1)')
+        if not strength > 0.0 or not half_life > 0.0 or not max_evidence >= 0.0:
+            raise ValueError('strength and half_life must be > 0, max_evidence >= 0')
+        self.prior = prior.copy()
+        self.strength = float(strength)
+        self.half_life = float(half_life)
+        self.max_evidence = float(max_evidence)
+        self.alpha0 = self.strength * prior
+        self.beta0 = self.strength * (1.0 - prior)
+        self.alpha = self.alpha0.copy()
+        self.beta = self.beta0.copy()
+        self.time = float(now)
+
+    @property
+    def n_edges(self) -> int:
+        """Number of edges."""
+        return len(self.prior)
+
+    @property
+    def mean(self) -> np.ndarray:
+        """(E,) posterior mean success probability."""
+        return self.alpha / (self.alpha + self.beta)
+
+    def relax(self, now: float) -> None:
+        """Decay the evidence toward the prior up to time ``now`` [s]."""
+        dt = float(now) - self.time
+        if dt > 0.0:
+            f = 2.0 ** (-dt / self.half_life)
+            self.alpha = self.alpha0 + (self.alpha - self.alpha0) * f
+            self.beta = self.beta0 + (self.beta - self.beta0) * f
+        # A clock that jumps back (a restarted simulation) restarts the decay from here.
+        self.time = float(now)
+
+    def observe_blocked(self, edges, weight: float = 1.0, now: Optional[float] = None):
+        """Add ``weight`` blocked observations to ``edges`` (indices or bool mask)."""
+        if now is not None:
+            self.relax(now)
+        self.beta[edges] = np.minimum(self.beta[edges] + weight,
+                                      self.beta0[edges] + self.max_evidence)
+
+    def observe_open(self, edges, weight: float = 1.0, now: Optional[float] = None):
+        """Add ``weight`` successful traversals to ``edges`` (indices or bool mask)."""
+        if now is not None:
+            self.relax(now)
+        self.alpha[edges] = np.minimum(self.alpha[edges] + weight,
+                                       self.alpha0[edges] + self.max_evidence)
+
+    def below_prior(self, tol: float = 1e-3) -> np.ndarray:
+        """(E,) bool: the belief is below its prior by more than ``tol`` (blocking evidence)."""
+        return self.mean < self.prior - tol
+
+    def blocked(self, threshold: float = 0.5) -> np.ndarray:
+        """Indices of edges whose success belief is below ``threshold``."""
+        return np.flatnonzero(self.mean < threshold)
+
+
+def check_scan(ranges, angle_min: float, angle_max: float, angle_increment: float,
+               range_min: float, range_max: float) -> Optional[str]:
+    """Why a LaserScan is garbage, or None when it is usable.
+
+    Garbage: non-finite or inconsistent angle/range fields, a beam count that does not
+    match ``angle_min .. angle_max`` in steps of ``angle_increment`` (one beam of slack
+    for drivers that include or omit the end point), or no finite range at all. Single
+    NaN / inf beams are legal (REP 117: invalid / no return) and simply carry no hit.
+    """
+    fields = (angle_min, angle_max, angle_increment, range_min, range_max)
+    if not all(math.isfinite(float(v)) for v in fields):
+        return 'non-finite angle or range limits'
+    if angle_increment == 0.0 or (angle_max - angle_min) / angle_increment < 0.0:
+        return f'angle_increment {angle_increment} does not step from angle_min to angle_max'
+    if not 0.0 <= range_min < range_max:
+        return f'range limits [{range_min}, {range_max}] are not 0 <= min < max'
+    n = len(ranges)
+    expected = int(math.floor((angle_max - angle_min) / angle_increment + 1e-6)) + 1
+    if n == 0 or abs(n - expected) > 1:
+        return f'{n} ranges, but the angle fields give {expected} beams'
+    r = np.asarray(ranges, dtype=np.float64)
+    if not np.isfinite(r).any():
+        return 'no finite range in the scan (all NaN / inf)'
+    return None
+
+
+def scan_points(pose, ranges, angle_min: float, angle_increment: float, range_min: float,
+                range_max: float) -> np.ndarray:
+    """(H, 2) map-frame points [m] of the beams that returned.
+
+    ``pose`` is the sensor's ``(x, y, yaw)`` [m, m, rad] in the map frame; a return is a
+    finite range inside ``[range_min, range_max]``.
+    """
+    r = np.asarray(ranges, dtype=np.float64)
+    ok = np.isfinite(r) & (r >= range_min) & (r <= range_max)
+    angles = pose[2] + angle_min + angle_increment * np.flatnonzero(ok)
+    r = r[ok]
+    return np.stack([pose[0] + r * np.cos(angles), pose[1] + r * np.sin(angles)], axis=1)
+
+
+def point_segment_distance(points, a, b) -> np.ndarray:
+    """(H, E) distance [m] from each point (H, 2) to each segment ``a[e] -> b[e]`` (E, 2)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
+    d = np.asarray(b, dtype=np.float64).reshape(-1, 2) - a
+    dd = np.einsum('ij,ij->i', d, d)
+    rel = points[:, None, :] - a[None, :, :]
+    t = np.einsum('hej,ej->he', rel, d) / np.where(dd > 0.0, dd, 1.0)
+    t = np.clip(t, 0.0, 1.0)
+    diff = rel - t[..., None] * d[None, :, :]
+    return np.sqrt(np.einsum('hej,hej->he', diff, diff))
+
+
+def blocked_edges(points, nodes, edges, distance: float, min_hits: int = 3,
+                  center=None, radius: float = np.inf) -> tuple:
+    """Edges with at least ``min_hits`` scan points within ``distance`` [m] of them.
+
+    ``nodes`` (N, 2) [m] and ``edges`` (E, 2) are the roadmap; only edges passing within
+    ``radius`` of ``center`` (the sensor, its range plus ``distance``) are tested, so the
+    cost is O(E) plus O(H x nearby edges). Returns ``(edge indices, hit counts)``.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    if len(points) == 0 or len(edges) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    a, b = nodes[edges[:, 0]], nodes[edges[:, 1]]
+    candidates = np.arange(len(edges))
+    if center is not None and np.isfinite(radius):
+        near = point_segment_distance(np.asarray(center, np.float64)[:2], a, b)[0]
+        candidates = np.flatnonzero(near <= radius + distance)
+        if len(candidates) == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    # Chunks of edges keep the (H, chunk) distance matrix near a few MB.
+    chunk = max(1, 250_000 // len(points))
+    hits = np.concatenate([
+        (point_segment_distance(points, a[c], b[c]) <= distance).sum(axis=0)
+        for c in np.array_split(candidates, max(1, -(-len(candidates) // chunk)))])
+    keep = hits >= int(min_hits)
+    return candidates[keep], hits[keep]

@@ -1,0 +1,129 @@
+"""Edge beliefs: Beta updates, half-life relaxation, the scan-versus-edge blocking test."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mdp_planner.core.beliefs import (EdgeBeliefs, blocked_edges, check_scan,
+                                      point_segment_distance, scan_points)
+
+
+def test_prior_and_updates():
+    b = EdgeBeliefs(0.9, n_edges=3, strength=10.0, half_life=100.0)
+    np.testing.assert_allclose(b.mean, 0.9)
+    b.observe_blocked([1], weight=5.0, now=0.0)
+    assert b.mean[1] == pytest.approx(9.0 / 15.0)
+    b.observe_open([2], weight=10.0, now=0.0)
+    assert b.mean[2] == pytest.approx(19.0 / 20.0)
+    assert b.mean[0] == pytest.approx(0.9)
+    np.testing.assert_array_equal(b.below_prior(), [False, True, False])
+    np.testing.assert_array_equal(b.blocked(0.7), [1])
+
+
+def test_half_life_relaxes_evidence_back_to_the_prior():
+    b = EdgeBeliefs(0.9, n_edges=1, strength=10.0, half_life=60.0, now=0.0)
+    b.observe_blocked([0], weight=8.0)
+    b.relax(60.0)                                   # one half-life: half the evidence
+    assert b.beta[0] == pytest.approx(1.0 + 4.0)
+    b.relax(120.0)
+    assert b.beta[0] == pytest.approx(1.0 + 2.0)
+    b.relax(60.0 * 40)
+    assert b.mean[0] == pytest.approx(0.9, abs=1e-9)
+    assert not b.below_prior().any()
+    # A clock that goes back (a restarted simulation) does not undo anything.
+    b.observe_blocked([0], weight=4.0)
+    b.relax(0.0)
+    assert b.beta[0] == pytest.approx(5.0, abs=1e-6)
+
+
+def test_evidence_is_capped():
+    b = EdgeBeliefs(0.5, n_edges=1, strength=2.0, max_evidence=10.0)
+    for _ in range(100):
+        b.observe_blocked([0])
+    assert b.beta[0] == pytest.approx(1.0 + 10.0)
+
+
+def test_bad_priors_are_rejected():
+    with pytest.raises(ValueError):
+        EdgeBeliefs(1.0, n_edges=2)
+    with pytest.raises(ValueError):
+        EdgeBeliefs(np.array([0.5, np.nan]))
+    with pytest.raises(ValueError):
+        EdgeBeliefs(0.5)
+
+
+def good_scan(n=360):
+    inc = 2 * math.pi / n
+    return dict(ranges=np.full(n, 2.0), angle_min=0.0, angle_max=inc * (n - 1),
+                angle_increment=inc, range_min=0.12, range_max=3.5)
+
+
+def test_scan_checks():
+    assert check_scan(**good_scan()) is None
+    scan = good_scan()
+    scan['ranges'][::2] = np.inf                   # no return: legal
+    scan['ranges'][1] = np.nan                     # one invalid beam: legal
+    assert check_scan(**scan) is None
+    for bad, match in [(dict(ranges=np.full(360, np.nan)), 'no finite'),
+                       (dict(ranges=np.full(360, np.inf)), 'no finite'),
+                       (dict(ranges=np.full(100, 2.0)), '100 ranges'),
+                       (dict(ranges=[]), '0 ranges'),
+                       (dict(angle_increment=0.0), 'angle_increment'),
+                       (dict(angle_max=np.nan), 'non-finite'),
+                       (dict(range_min=4.0), 'range limits')]:
+        scan = good_scan()
+        scan.update(bad)
+        assert match in check_scan(**scan)
+
+
+def test_scan_points_are_in_the_map_frame():
+    ranges = np.array([1.0, np.inf, 2.0, 0.05, np.nan])
+    pts = scan_points((1.0, 2.0, math.pi / 2), ranges, angle_min=0.0,
+                      angle_increment=math.pi / 2, range_min=0.12, range_max=3.5)
+    # Beam 0 looks along the robot's heading (+y), beam 2 backwards (-y).
+    np.testing.assert_allclose(pts, [[1.0, 3.0], [1.0, 0.0]], atol=1e-12)
+
+
+def test_point_segment_distance_matches_brute_force():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-3, 3, (20, 2))
+    a, b = rng.uniform(-3, 3, (15, 2)), rng.uniform(-3, 3, (15, 2))
+    got = point_segment_distance(pts, a, b)
+    t = np.linspace(0.0, 1.0, 20001)
+    for e in range(15):
+        line = a[e] + t[:, None] * (b[e] - a[e])
+        brute = np.linalg.norm(pts[:, None, :] - line[None], axis=2).min(axis=1)
+        np.testing.assert_allclose(got[:, e], brute, atol=1e-3)
+    # A degenerate segment is a point.
+    assert point_segment_distance([[1.0, 1.0]], [[0, 0]], [[0, 0]])[0, 0] == pytest.approx(
+        math.sqrt(2))
+
+
+def test_obstacle_across_an_edge_blocks_it_and_a_wall_beside_it_does_not():
+    nodes = np.array([[0.0, 0.0], [3.0, 0.0], [0.0, 3.0]])
+    edges = np.array([[0, 1], [0, 2]])
+    # A box 0.3 m wide across edge 0-1 at x = 1.5, and a wall 0.3 m beside edge 0-2.
+    box = np.stack([np.full(7, 1.5), np.linspace(-0.15, 0.15, 7)], axis=1)
+    wall = np.stack([np.full(20, 0.3), np.linspace(0.5, 2.5, 20)], axis=1)
+    hit, count = blocked_edges(np.vstack([box, wall]), nodes, edges, distance=0.12,
+                               min_hits=3)
+    np.testing.assert_array_equal(hit, [0])
+    assert count[0] == 5                             # |y| <= 0.1 of the 7 points
+    hit, _ = blocked_edges(box, nodes, edges, distance=0.12, min_hits=6)
+    assert len(hit) == 0
+    # Restricting to edges near the sensor gives the same answer, faster.
+    hit, _ = blocked_edges(box, nodes, edges, 0.12, 3, center=(0.5, 0.0), radius=3.5)
+    np.testing.assert_array_equal(hit, [0])
+    hit, _ = blocked_edges(box, nodes, edges, 0.12, 3, center=(20.0, 20.0), radius=3.5)
+    assert len(hit) == 0
+
+
+def test_blocking_test_scales_to_a_big_roadmap():
+    rng = np.random.default_rng(3)
+    nodes = rng.uniform(0, 100, (20000, 2))
+    edges = np.stack([np.arange(19999), np.arange(1, 20000)], axis=1)
+    pts = rng.uniform(40, 45, (360, 2))
+    hit_all, _ = blocked_edges(pts, nodes, edges, 0.12, 1)
+    hit_near, _ = blocked_edges(pts, nodes, edges, 0.12, 1, center=(42.5, 42.5), radius=5.0)
+    np.testing.assert_array_equal(hit_all, hit_near)
