@@ -50,6 +50,8 @@ def parse_args(argv=None):
     p.add_argument('--processes', action='store_true', help='one process per node')
     p.add_argument('--blocker', nargs=2, type=float, action='append', default=[],
                    metavar=('X', 'Y'), help='place a blocker box here when the goal is sent')
+    p.add_argument('--blocker-size', type=float, default=0.5,
+                   help='side of the blocker boxes [m]')
     p.add_argument('--demo-blocker', action='store_true',
                    help='drop a blocker on the first plan so the decision layer reroutes')
     p.add_argument('--demo', action='store_true',
@@ -78,7 +80,8 @@ def parse_value(text: str):
 def node_overrides(args, map_path: str) -> dict:
     """Per-node parameter overrides the bringup applies on top of the parameter file."""
     overrides = {name: {'use_sim_time': True} for name in NODES}
-    overrides['sim_node'] = {'use_sim_time': False, 'start_pose': [float(v) for v in args.start]}
+    overrides['sim_node'] = {'use_sim_time': False, 'start_pose': [float(v) for v in args.start],
+                             'blocker_size': float(args.blocker_size)}
     overrides['map_node']['yaml_filename'] = map_path
     overrides['sim_node']['yaml_filename'] = map_path
     for item in args.param:
@@ -138,7 +141,8 @@ def run(args) -> RunRecord:
     from mdp_planner.nodes.stack_monitor import StackMonitor
 
     map_path = str(Path(args.map).resolve()) if args.map else str(package_paths.default_map())
-    record = RunRecord(map=map_path, start=list(args.start), goal=list(args.goal))
+    record = RunRecord(map=map_path, start=list(args.start), goal=list(args.goal),
+                       blocker_size=args.blocker_size)
     overrides = node_overrides(args, map_path)
     rclpy.init(args=['--ros-args', '--params-file', args.params_file])
     procs = start_processes(args, overrides) if args.processes else []

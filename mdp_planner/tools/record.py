@@ -34,6 +34,7 @@ class RunRecord:
     collisions: int = 0
     success: bool = False
     goal_tolerance: float = 0.3
+    blocker_size: float = 0.5                                     # [m] side of a blocker box
     sim_time: float = 0.0
     wall_time: float = 0.0
     events: List[str] = field(default_factory=list)
@@ -56,16 +57,18 @@ class RunRecord:
         return True
 
     def route_changes(self) -> int:
-        """How often the decision layer's route went somewhere new (first route excluded).
+        """How often the robot was sent somewhere new: routes that leave the first plan.
 
-        A route is republished as the robot advances; it counts as a change only when it
-        is not the continuation of the previous one (its goal-side part differs).
+        The first plan, then every route, in order; a route is republished as the robot
+        advances, so it counts as a change only when its goal-side part (all but the
+        robot's pose) is not the tail of the previous one.
         """
+        paths = [p['points'] for p in self.plans[:1]] + [r['points'] for r in self.routes]
         changes = 0
-        for prev, cur in zip(self.routes, self.routes[1:]):
-            a = [tuple(p) for p in prev['points'][1:]]
-            b = [tuple(p) for p in cur['points'][1:]]
-            if b and b != a[len(a) - len(b):] and cur['points']:
+        for prev, cur in zip(paths, paths[1:]):
+            a = [tuple(p) for p in prev[1:]]
+            b = [tuple(p) for p in cur[1:]]
+            if b and b != a[len(a) - len(b):]:
                 changes += 1
         return changes
 

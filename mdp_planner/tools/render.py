@@ -29,7 +29,7 @@ def _distinct_routes(record: RunRecord):
     return kept
 
 
-def render(record: RunRecord, out_path: str, blocker_size: float = 0.5) -> None:
+def render(record: RunRecord, out_path: str) -> None:
     """Write a PNG of ``record`` to ``out_path``."""
     import matplotlib
     matplotlib.use('Agg')
@@ -71,6 +71,7 @@ def render(record: RunRecord, out_path: str, blocker_size: float = 0.5) -> None:
         lc.set_array(speed[1:])
         ax.add_collection(lc)
         fig.colorbar(lc, ax=ax, fraction=0.035, pad=0.02, label='speed [m/s]')
+    blocker_size = record.blocker_size
     for blockers in record.blockers[-1:]:
         for i, (bx, by) in enumerate(blockers['poses']):
             ax.add_patch(Rectangle((bx - blocker_size / 2, by - blocker_size / 2),
