@@ -171,10 +171,14 @@ def test_wall_split_gives_two_components_and_query_fails_cleanly():
 
 
 def test_rooms_and_doors_queries_succeed_at_2000():
-    raw = maps.rooms_and_doors(rows=4, cols=6, room_size=5.0, door_width=0.7, seed=0)
-    assert query_success(raw, build_prm(raw, 2000, seed=0)) >= 0.99
-    # Uniform sampling alone leaves this building in pieces (why the sampler exists).
-    assert query_success(raw, build_prm(raw, 2000, seed=0, sampler='uniform')) < 0.9
+    uniform = []
+    for seed in range(6):
+        raw = maps.rooms_and_doors(rows=4, cols=6, room_size=5.0, door_width=0.7, seed=seed)
+        assert query_success(raw, build_prm(raw, 2000, seed=seed)) >= 0.99
+        uniform.append(query_success(raw, build_prm(raw, 2000, seed=seed, sampler='uniform')))
+    # Uniform sampling alone leaves some of these buildings in pieces (why the sampler
+    # exists): this checks that the test can fail.
+    assert min(uniform) < 0.9
 
 
 def test_narrow_cells_finds_the_door_not_the_room():
@@ -221,6 +225,25 @@ def test_connect_finds_nodes_beyond_the_k_nearest():
     joined, ids = rm.connect([[3.9, 2.0]], grid, k=3)
     assert joined.degree()[ids[0]] == 1
     assert joined.edges[-1].tolist() == [30, 31]
+
+
+def test_components_are_bridged_beyond_the_k_nearest():
+    """Two tight clusters whose k nearest are all their own: the bridge step joins them."""
+    grid = OccupancyGrid(np.zeros((40, 40), np.int8), 0.1, (0.0, 0.0, 0.0))
+    rng = np.random.default_rng(0)
+    nodes = np.concatenate([rng.uniform(0.9, 1.1, (6, 2)), rng.uniform(2.9, 3.1, (6, 2))])
+    tree = cKDTree(nodes)
+    edges = roadmap_module._candidate_edges(tree, 2, np.inf, len(nodes))
+    assert len(np.unique(Roadmap.from_graph(nodes, edges).components())) == 2
+    joined = roadmap_module._bridge_components(tree, edges, 6, np.inf, grid, False)
+    assert len(np.unique(Roadmap.from_graph(nodes, joined).components())) == 1
+    assert set(map(tuple, edges.tolist())) <= set(map(tuple, joined.tolist()))
+    # A wall between them: nothing to bridge, nothing added.
+    walled = np.zeros((40, 40), np.int8)
+    walled[:, 20] = 100
+    wall = OccupancyGrid(walled, 0.1, (0.0, 0.0, 0.0))
+    assert np.array_equal(roadmap_module._bridge_components(tree, edges, 6, np.inf, wall,
+                                                            False), edges)
 
 
 def test_prm_star_and_max_edge_length():

@@ -6,7 +6,8 @@ the free space of the grid inflated by the robot radius, joins each to its k nea
 neighbours (scipy cKDTree; or the PRM* count of Karaman & Frazzoli 2011) and checks every
 candidate edge in one batched pass with :meth:`OccupancyGrid.segments_free`, which is
 exact at grid resolution. Narrow passages (doors) get extra milestones from a
-narrow-passage sampler, and those milestones look at more neighbours.
+narrow-passage sampler, joined to the uniform milestones around them, and milestones left
+outside the largest component look further for a visible milestone of another component.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ CONNECTIONS = ('knn', 'prm_star')
 SAMPLERS = ('uniform', 'gaussian', 'bridge', 'passage')
 NARROW_FRACTION = 0.2  # share of the milestones a narrow-passage sampler places
 PASSAGE_WIDTH = 1.0  # [m] free width (after inflation) at or below which space is narrow
+BRIDGE_K_FACTOR = 3  # milestones outside the largest component try this many times k
 SAMPLER_ROUNDS = 20  # batches a rejection sampler (gaussian, bridge) may draw
 CACHE_VERSION = 1  # bump when build_prm changes what it builds for the same parameters
 
@@ -230,6 +232,11 @@ def build_prm(grid: OccupancyGrid, n_samples: int, k: int = 10, robot_radius: fl
               cache: bool = False, cache_dir=None) -> Roadmap:
     """Build a PRM on the raw ``grid``, inflated here by ``robot_radius``.
 
+    Steps: inflate; sample milestones in free cells; join each to its k nearest
+    (cKDTree), narrow-passage milestones also to their k nearest uniform ones; check every
+    candidate edge in one batched exact pass; then let milestones outside the largest
+    component try their ``BRIDGE_K_FACTOR * k`` nearest for an edge to another component.
+
     Parameters
     ----------
     grid : OccupancyGrid
@@ -314,9 +321,12 @@ def _build(grid, params):
     cells = np.concatenate([_uniform_free(blocked, n - len(narrow), rng), narrow])
     nodes = inflated.cell_to_world(cells - 0.5)
     k = prm_star_k(n) if params['connection'] == 'prm_star' else params['k']
-    edges = _candidate_edges(nodes, k, params['max_edge_length'], n - len(narrow))
-    ok = inflated.segments_free(nodes[edges[:, 0]], nodes[edges[:, 1]], allow_unknown)
-    edges = edges[ok]
+    tree = cKDTree(nodes)
+    edges = _candidate_edges(tree, k, params['max_edge_length'], n - len(narrow))
+    edges = edges[inflated.segments_free(nodes[edges[:, 0]], nodes[edges[:, 1]],
+                                         allow_unknown)]
+    edges = _bridge_components(tree, edges, BRIDGE_K_FACTOR * k, params['max_edge_length'],
+                               inflated, allow_unknown)
     return Roadmap(nodes, edges, _edge_lengths(nodes, edges), params)
 
 
@@ -478,7 +488,7 @@ NARROW_SAMPLERS = {'gaussian': _gaussian, 'bridge': _bridge, 'passage': _passage
 
 
 # ---------------------------------------------------------------------- edges
-def _candidate_edges(nodes, k, max_edge_length, n_uniform):
+def _candidate_edges(tree, k, max_edge_length, n_uniform):
     """Unique pairs i < j: every node with its k nearest; narrow ones also with uniform ones.
 
     Milestones ``n_uniform..N-1`` come from a narrow-passage sampler. They are dense where
@@ -486,16 +496,40 @@ def _candidate_edges(nodes, k, max_edge_length, n_uniform):
     a component of its own: each one also takes its k nearest *uniform* milestones, which
     ties the passage to the open space on both of its sides.
     """
-    n = len(nodes)
+    n, nodes = tree.n, tree.data
     if n < 2:
         return np.zeros((0, 2), np.int64)
-    tree = cKDTree(nodes)
     pairs = [_knn_pairs(tree, np.arange(n), min(k, n - 1), max_edge_length)]
     narrow = np.arange(n_uniform, n)
     if len(narrow) and n_uniform > 0:
         pairs.append(_knn_pairs(cKDTree(nodes[:n_uniform]), narrow, min(k, n_uniform),
                                 max_edge_length, points=nodes[narrow]))
     return _normalise_edges(np.concatenate(pairs), n, checked=True)
+
+
+def _bridge_components(tree, edges, k, max_edge_length, inflated, allow_unknown):
+    """Add the free edges from milestones outside the largest component to other components.
+
+    With k nearest neighbours a cluster of milestones can miss a neighbour it sees just
+    beyond its k nearest (a corridor dense with passage milestones, a sparse corner). Only
+    the milestones outside the largest component look again, at their k nearest here
+    (``BRIDGE_K_FACTOR`` times the connection k), and only pairs that would join two
+    components are checked, so a connected roadmap costs one component labelling.
+    """
+    n = tree.n
+    if n < 2:
+        return edges
+    graph = sparse.csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    count, labels = csgraph.connected_components(graph, directed=False)
+    if count == 1:
+        return edges
+    largest = np.argmax(np.bincount(labels))
+    ids = np.flatnonzero(labels != largest)
+    pairs = _knn_pairs(tree, ids, min(k, n - 1), max_edge_length)
+    pairs = _normalise_edges(pairs[labels[pairs[:, 0]] != labels[pairs[:, 1]]], n, checked=True)
+    nodes = tree.data
+    ok = inflated.segments_free(nodes[pairs[:, 0]], nodes[pairs[:, 1]], allow_unknown)
+    return _normalise_edges(np.concatenate([edges, pairs[ok]]), n, checked=True)
 
 
 def _knn_pairs(tree, ids, k, max_edge_length, points=None):
