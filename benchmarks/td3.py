@@ -29,7 +29,6 @@ import csv
 import dataclasses
 import importlib.util
 import json
-import os
 import sys
 import time
 import warnings
@@ -197,6 +196,122 @@ def run_lunar(args) -> dict:
     return out
 
 
+# ---------------------------------------------------------------------- part 2
+def run_throughput(args) -> dict:
+    """Ours and SB3's TD3, zoo settings, alternating windows of steps after learning_starts."""
+    from stable_baselines3 import TD3 as SB3TD3
+    from stable_baselines3.common.noise import NormalActionNoise as SB3Noise
+    measured = 1_000 if args.quick else 20_000
+    window = 250 if args.quick else 1_000
+    starts = 1_000 if args.quick else ZOO['learning_starts']
+    settings = dict(ZOO, learning_starts=starts)
+    ours = TD3(make_lunar(), action_noise=zoo_noise(), seed=args.seed, **settings)
+    sb3_kw = {k: v for k, v in settings.items() if k != 'net_arch'}
+    noise = SB3Noise(np.zeros(2), ZOO_SIGMA * np.ones(2))
+    sb3 = SB3TD3('MlpPolicy', make_lunar(), action_noise=noise,
+                 policy_kwargs=dict(net_arch=settings['net_arch']), train_freq=1,
+                 gradient_steps=1, seed=args.seed, device='cpu', verbose=0, **sb3_kw)
+    # Fill both buffers with learning_starts random steps (untimed), one update each.
+    ours.learn(starts + 1, progress_bar=False)
+    sb3.learn(starts + 1)
+    cpu = {'ours': 0.0, 'sb3': 0.0}
+    wall = {'ours': 0.0, 'sb3': 0.0}
+    from tqdm import tqdm
+    bar = tqdm(total=2 * measured, unit='step', desc='throughput', mininterval=1.0)
+    done = 0
+    while done < measured:
+        n = min(window, measured - done)
+        for name in ('ours', 'sb3'):
+            c0, w0 = time.process_time(), time.perf_counter()
+            if name == 'ours':
+                ours.learn(ours.num_timesteps + n, progress_bar=False,
+                           reset_num_timesteps=False)
+            else:
+                sb3.learn(n, reset_num_timesteps=False)
+            cpu[name] += time.process_time() - c0
+            wall[name] += time.perf_counter() - w0
+            bar.update(n)
+        done += n
+    bar.close()
+    out = {'steps_each': measured, 'window': window, 'learning_starts': starts,
+           'torch_threads': torch.get_num_threads(),
+           'ours_steps_per_s_wall': measured / wall['ours'],
+           'sb3_steps_per_s_wall': measured / wall['sb3'],
+           'ours_steps_per_s_cpu': measured / cpu['ours'],
+           'sb3_steps_per_s_cpu': measured / cpu['sb3'],
+           'ratio_wall': wall['sb3'] / wall['ours'], 'ratio_cpu': cpu['sb3'] / cpu['ours'],
+           'target_ratio': 1.3}
+    (RESULTS / ('td3_throughput' + ('_quick' if args.quick else '') + '.json')).write_text(
+        json.dumps(out, indent=2) + '\n')
+    return out
+
+
+# ---------------------------------------------------------------------- part 3
+NAV_SEED = 20_000_000  # benchmark episodes: seeds never used in training (train.py)
+
+
+def run_nav(args) -> dict:
+    """Shipped TD3 controller vs pure pursuit on the same seeded route-following episodes."""
+    from mdp_planner.tools.train import (DEFAULT_MODEL, EVAL_GOAL_RADIUS, PurePursuitPolicy,
+                                         evaluate_navigation, make_env)
+    n = 20 if args.quick else 200
+    model = TD3.load(str(args.model or DEFAULT_MODEL))
+    lookahead = model.metadata.get('obs', {}).get('lookahead', 0.6)
+    seeds = range(NAV_SEED, NAV_SEED + n)
+    out = {'episodes': n, 'seeds': [NAV_SEED, NAV_SEED + n - 1],
+           'goal_radius': EVAL_GOAL_RADIUS, 'model': str(args.model or DEFAULT_MODEL),
+           'model_steps': model.metadata.get('steps'), 'results': {}}
+    for difficulty in ('empty', 'cluttered', 'corridors', 'doors'):
+        env = make_env(difficulty, goal_radius=EVAL_GOAL_RADIUS)
+        row = {}
+        row['td3'] = evaluate_navigation(model, env, seeds, progress=True)
+        for la in (lookahead, 0.3):
+            pp = PurePursuitPolicy(env, la)
+            row[f'pure_pursuit_{la:g}'] = evaluate_navigation(pp, env, seeds, progress=True)
+        out['results'][difficulty] = row
+    (RESULTS / ('td3_nav' + ('_quick' if args.quick else '') + '.json')).write_text(
+        json.dumps(out, indent=2) + '\n')
+    return out
+
+
+# ---------------------------------------------------------------------- report
+def table(results: dict) -> str:
+    """The printed summary of every part that ran."""
+    lines = []
+    if 'lunar' in results:
+        r = results['lunar']
+        lines += ['LunarLanderContinuous-v3, rl-baselines3-zoo TD3 settings',
+                  f"  steps {r['steps']}, seed {r['seed']}, {r['torch_threads']} torch thread(s)",
+                  f"  mean return over {r['eval_episodes']} evaluation episodes: "
+                  f"{r['mean_return']:.1f} +- {r['std_return']:.1f}  (target >= 230; "
+                  f"zoo 207 +- 68)", '']
+    if 'throughput' in results:
+        r = results['throughput']
+        lines += [f"Training throughput, env steps/s incl. updates ({r['steps_each']} steps "
+                  f"each after learning_starts, {r['torch_threads']} torch thread(s))",
+                  f"  {'':14s}{'ours':>10s}{'SB3':>10s}{'ratio':>8s}",
+                  f"  {'wall time':14s}{r['ours_steps_per_s_wall']:10.1f}"
+                  f"{r['sb3_steps_per_s_wall']:10.1f}{r['ratio_wall']:7.2f}x",
+                  f"  {'CPU time':14s}{r['ours_steps_per_s_cpu']:10.1f}"
+                  f"{r['sb3_steps_per_s_cpu']:10.1f}{r['ratio_cpu']:7.2f}x  (target >= 1.3x)",
+                  '']
+    if 'nav' in results:
+        r = results['nav']
+        lines += [f"Route following on LocalNavEnv, {r['episodes']} seeded episodes per "
+                  f"difficulty (seeds {r['seeds'][0]}..{r['seeds'][1]}), goal radius "
+                  f"{r['goal_radius']} m",
+                  f"  {'difficulty':11s}{'controller':20s}{'success':>9s}{'collision':>10s}"
+                  f"{'time [s]':>10s}"]
+        for difficulty, row in r['results'].items():
+            for name, m in row.items():
+                lines.append(f"  {difficulty:11s}{name:20s}{100 * m['success_rate']:8.1f}%"
+                             f"{100 * m['collision_rate']:9.1f}%"
+                             f"{m['mean_time_to_target_s']:10.1f}")
+        lines.append('  targets: td3 success >= 95 % and collisions <= 2 % on cluttered and '
+                     'doors; td3 success >= pure pursuit on every difficulty')
+    return '\n'.join(lines)
+
+
 # ---------------------------------------------------------------------- main
 def main(argv=None):
     """Run the selected parts, print the table, write the JSON."""
@@ -208,6 +323,8 @@ def main(argv=None):
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--lunar-steps', type=int, default=0, help='override the 300k steps')
     p.add_argument('--fresh', action='store_true', help='ignore an existing checkpoint')
+    p.add_argument('--model', default='', help='controller model for the nav part '
+                   '(default: the shipped one)')
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     warnings.filterwarnings('ignore', category=UserWarning)
@@ -216,9 +333,13 @@ def main(argv=None):
     results = {}
     if 'lunar' in parts:
         results['lunar'] = run_lunar(args)
+    if 'throughput' in parts:
+        results['throughput'] = run_throughput(args)
+    if 'nav' in parts:
+        results['nav'] = run_nav(args)
     name = 'td3_quick.json' if args.quick else 'td3.json'
     (RESULTS / name).write_text(json.dumps(results, indent=2) + '\n')
-    print(json.dumps(results, indent=2))
+    print(table(results))
 
 
 if __name__ == '__main__':

@@ -17,7 +17,17 @@ decision_node:
   ros__parameters: {}
 
 controller_node:
-  ros__parameters: {}
+  ros__parameters:
+    controller_type: td3     # td3 (learned) or pure_pursuit (also the fallback without a model)
+    model_path: ""           # empty: the shipped mdp_planner/models/local_controller_td3.pt
+    lookahead: 0.6           # [m] point ahead on the route steered to (the model's training value)
+    goal_tolerance: 0.15     # [m] stop this close to the route's last point
+    max_linear_speed: 0.22   # [m/s]
+    max_angular_speed: 2.84  # [rad/s]
+    safety_distance: 0.2     # [m] a scan reading this close ahead stops forward motion
+    control_rate: 10.0       # [Hz] cmd_vel rate (node clock: sim time with use_sim_time)
+    odom_timeout: 0.5        # [s] stop when odometry goes silent
+    scan_timeout: 1.0        # [s] the TD3 controller stops when scans go silent
 
 sim_node:
   ros__parameters:

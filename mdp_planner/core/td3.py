@@ -115,8 +115,9 @@ class ReplayBuffer:
 
 
 class Dense(nn.Module):
-    """Affine layer y = x W + b with W stored (in, out): a plain GEMM, which MKL runs faster
-    on this layout than on nn.Linear's (out, in). Initialised exactly like ``nn.Linear``.
+    """Affine layer y = x W + b, W stored (in, out), initialised exactly like ``nn.Linear``.
+
+    ``detach=True`` in :meth:`forward` uses the weights as constants (no weight gradients).
     """
 
     def __init__(self, n_in: int, n_out: int):
@@ -235,8 +236,8 @@ class TD3:
         self.target_policy_noise = float(target_policy_noise)
         self.target_noise_clip = float(target_noise_clip)
         if isinstance(action_noise, (int, float)):
-            action_noise = NormalActionNoise(np.zeros(self.act_dim), np.full(self.act_dim,
-                                                                           action_noise))
+            sigma = float(action_noise)
+            action_noise = NormalActionNoise(np.zeros(self.act_dim), np.full(self.act_dim, sigma))
         self.action_noise = action_noise
         if isinstance(net_arch, dict):
             self.net_arch = {'pi': list(net_arch['pi']), 'qf': list(net_arch['qf'])}
@@ -267,7 +268,7 @@ class TD3:
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=fused)
         self._online = [*self.actor.parameters(), *self.critic.parameters()]
         self._target = [*self.actor_target.parameters(), *self.critic_target.parameters()]
-        self.replay_buffer = ReplayBuffer(self.buffer_size, self.obs_dim, self.act_dim)
+        self._replay_buffer: Optional[ReplayBuffer] = None  # allocated when first needed
         self._low = self.action_space.low.astype(np.float32)
         self._high = self.action_space.high.astype(np.float32)
 
@@ -283,6 +284,13 @@ class TD3:
         self._pending_reset_seed = self.seed
 
     # ------------------------------------------------------------------ helpers
+    @property
+    def replay_buffer(self) -> ReplayBuffer:
+        """The replay buffer, allocated on first use (a model loaded to act needs none)."""
+        if self._replay_buffer is None:
+            self._replay_buffer = ReplayBuffer(self.buffer_size, self.obs_dim, self.act_dim)
+        return self._replay_buffer
+
     @property
     def obs_dim(self) -> int:
         return int(self.observation_space.shape[0])
@@ -340,21 +348,29 @@ class TD3:
         return a
 
     # ------------------------------------------------------------------ learning
+    def target_actions(self, next_obs: torch.Tensor) -> torch.Tensor:
+        """Target policy smoothing: mu'(s') plus clipped Gaussian noise, clipped to [-1, 1]."""
+        noise = torch.randn((next_obs.shape[0], self.act_dim), generator=self.torch_rng,
+                            device=self.device)
+        clip = self.target_noise_clip
+        noise = noise.mul_(self.target_policy_noise).clamp_(-clip, clip)
+        return (self.actor_target(next_obs) + noise).clamp_(-1.0, 1.0)
+
+    def target_q(self, rew: torch.Tensor, next_obs: torch.Tensor,
+                 term: torch.Tensor) -> torch.Tensor:
+        """Clipped double-Q target r + gamma (1 - terminated) min(Q1', Q2')(s', a~'), (B, 1)."""
+        with torch.no_grad():
+            next_q1, next_q2 = self.critic_target(next_obs, self.target_actions(next_obs))
+            return rew + self.gamma * (1.0 - term) * torch.minimum(next_q1, next_q2)
+
     def _train_step(self):
         """One TD3 update from a replay batch (the three tricks are commented inline)."""
         obs, act, rew, next_obs, term = self.replay_buffer.sample(self.batch_size, self.rng)
         if self.device.type != 'cpu':
             obs, act, rew, next_obs, term = (t.to(self.device, non_blocking=True)
                                              for t in (obs, act, rew, next_obs, term))
-        with torch.no_grad():
-            # Target policy smoothing: clipped Gaussian noise around the target action.
-            noise = torch.randn(act.shape, generator=self.torch_rng, device=self.device)
-            noise = noise.mul_(self.target_policy_noise).clamp_(-self.target_noise_clip,
-                                                                 self.target_noise_clip)
-            next_act = (self.actor_target(next_obs) + noise).clamp_(-1.0, 1.0)
-            # Clipped double Q: the smaller of the two target critics.
-            next_q1, next_q2 = self.critic_target(next_obs, next_act)
-            target_q = rew + self.gamma * (1.0 - term) * torch.minimum(next_q1, next_q2)
+        # Clipped double Q with target policy smoothing (target_q, target_actions).
+        target_q = self.target_q(rew, next_obs, term)
         q1, q2 = self.critic(obs, act)
         # Sum of the two critics' mean squared errors.
         critic_loss = (q1 - target_q).square().mean() + (q2 - target_q).square().mean()
@@ -512,6 +528,11 @@ class TD3:
                 torch.save(state, f)
                 f.flush()
                 os.fsync(f.fileno())
+            # mkstemp creates the file private (0600); give it the permissions of a plain
+            # new file, so an installed model is readable.
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)
             os.replace(tmp, path)
         except BaseException:
             if os.path.exists(tmp):
@@ -539,8 +560,6 @@ class TD3:
                                  f'{obs_space.shape} and actions {act_space.shape}, the env '
                                  f'has {env.observation_space.shape} and '
                                  f'{env.action_space.shape}')
-        if 'replay_buffer' not in state or not replay_buffer or env is None:
-            hp['buffer_size'] = hp['buffer_size'] if env is not None else 1
         model = cls(env, action_noise=noise, device=device, observation_space=obs_space,
                     action_space=act_space, **hp)
         try:

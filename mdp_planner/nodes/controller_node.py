@@ -1,0 +1,297 @@
+"""controller_node: follow the route with the TD3 actor (or pure pursuit), publish cmd_vel.
+
+Subscribes ``route`` (nav_msgs/Path, reliable; until a route has arrived the latched
+``plan`` is followed instead), ``odom`` (nav_msgs/Odometry) and ``scan``
+(sensor_msgs/LaserScan, sensor-data QoS). A timer at ``control_rate`` Hz (node clock,
+so sim time when ``use_sim_time`` is set) picks the point ``lookahead`` metres ahead of
+the robot on the path and publishes ``cmd_vel`` (geometry_msgs/Twist):
+
+- ``td3``: the shipped (or ``model_path``) actor on exactly the observation it was trained
+  with, :func:`mdp_planner.sim.nav_env.build_observation` of the scan, the lookahead
+  point and the odometry velocities;
+- ``pure_pursuit``: :class:`mdp_planner.core.pure_pursuit.PurePursuit`, also the fallback
+  (with a warning) when the model file is missing or unreadable.
+
+Velocities are clipped to ``max_linear_speed`` / ``max_angular_speed``; a scan reading
+closer than ``safety_distance`` in the direction of travel stops forward motion. The
+robot stops (one zero Twist, then silence) at the goal (within ``goal_tolerance``), on
+an empty path, when odometry is silent for ``odom_timeout`` s or is not finite.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from typing import Optional
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import Twist
+from nav_msgs.msg import Odometry, Path
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import LaserScan
+
+from mdp_planner.core.pure_pursuit import PathTracker, PurePursuit, to_robot_frame
+from mdp_planner.core.td3 import TD3, ModelLoadError
+from mdp_planner.nodes.conversions import msg_to_points, pose_xy_yaw
+from mdp_planner.nodes.parameters import Param, ParameterSet
+from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
+from mdp_planner.sim.nav_env import SectorBinner, action_to_command, build_observation
+
+SHIPPED_MODEL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                             'models', 'local_controller_td3.pt')
+#: Observation settings of a model whose metadata does not say (LocalNavEnv defaults).
+DEFAULT_OBS = dict(n_sectors=24, max_target_distance=5.0, lookahead=0.6, max_linear=0.22,
+                   max_angular=2.84, range_max=3.5)
+TRAVEL_CONE = math.radians(35.0)  # [rad] half-angle of the "direction of travel" for safety
+
+
+def _stamp_s(stamp) -> float:
+    return stamp.sec + 1e-9 * stamp.nanosec
+
+
+class ControllerNode(Node):
+    """Local controller: route + odom + scan in, cmd_vel out at a fixed rate."""
+
+    def __init__(self, **kwargs):
+        super().__init__('controller_node', **kwargs)
+        self.params = ParameterSet(self, [
+            Param('controller_type', 'td3', 'Learned TD3 actor or the classical pure pursuit',
+                  choices=('td3', 'pure_pursuit')),
+            Param('model_path', '', 'TD3 model file; empty = the model shipped in the package'),
+            Param('lookahead', 0.6, 'Distance ahead on the path of the point steered to [m]',
+                  low=0.05, high=5.0),
+            Param('goal_tolerance', 0.15, 'Stop within this distance of the goal [m]',
+                  low=0.01, high=2.0),
+            Param('max_linear_speed', 0.22, 'Forward speed limit [m/s]', low=0.0, high=5.0),
+            Param('max_angular_speed', 2.84, 'Turn rate limit [rad/s]', low=0.0, high=20.0),
+            Param('safety_distance', 0.2, 'A scan reading closer than this [m] within '
+                  f'{math.degrees(TRAVEL_CONE):.0f} deg of the direction of travel stops '
+                  'forward motion (0 disables)', low=0.0, high=5.0),
+            Param('control_rate', 10.0, 'cmd_vel messages per second [Hz] (node clock)',
+                  low=0.5, high=200.0),
+            Param('odom_timeout', 0.5, 'Stop when no odometry came for this long [s]',
+                  low=0.01, high=60.0),
+            Param('scan_timeout', 1.0, 'TD3 stops when no scan came for this long [s]',
+                  low=0.01, high=60.0),
+        ], on_change=self._on_params_changed)
+        self.model: Optional[TD3] = None
+        self.obs_config = dict(DEFAULT_OBS)
+        self.active = 'pure_pursuit'
+        self._load_controller()
+        self._pose = None  # (x, y, yaw) [m, m, rad]
+        self._vel = (0.0, 0.0)
+        self._odom_time = None  # node-clock seconds of the last good odometry
+        self._odom_frame = ''
+        self._scan = None
+        self._scan_time = None
+        self._binner_key = None
+        self._binner = None
+        self._route_seen = False
+        self._tracker: Optional[PathTracker] = None
+        self._pursuit = self._make_pursuit()
+        self._stopped = True  # the last published command was zero (or none yet)
+        self._arrived = False
+        self.last_step_s = 0.0  # wall time of the last control step [s]
+        self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', RELIABLE)
+        self.create_subscription(Path, 'route', self.route_callback, RELIABLE)
+        self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
+        self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
+        self.create_subscription(LaserScan, 'scan', self.scan_callback, SENSOR)
+        self._timer = self.create_timer(1.0 / self.params['control_rate'], self.timer_callback)
+
+    # ------------------------------------------------------------------ parameters
+    def _make_pursuit(self) -> PurePursuit:
+        p = self.params
+        pp = PurePursuit(p['lookahead'], p['max_linear_speed'], p['max_angular_speed'],
+                         p['goal_tolerance'])
+        if self._tracker is not None:
+            pp.tracker = self._tracker
+        return pp
+
+    def _load_controller(self):
+        """Load the TD3 model when asked for; fall back to pure pursuit with a warning."""
+        self.model, self.active = None, 'pure_pursuit'
+        if self.params['controller_type'] != 'td3':
+            self.get_logger().info('controller: pure pursuit')
+            return
+        path = self.params['model_path'].strip() or SHIPPED_MODEL
+        try:
+            model = TD3.load(path)
+        except ModelLoadError as exc:
+            self.get_logger().warning(f'{exc}; falling back to pure pursuit')
+            return
+        meta = dict(DEFAULT_OBS)
+        meta.update(getattr(model, 'metadata', {}).get('obs', {}))
+        expected = meta['n_sectors'] + 5
+        if model.obs_dim != expected or model.act_dim != 2:
+            self.get_logger().warning(
+                f'{path}: the model takes {model.obs_dim} observations and {model.act_dim} '
+                f'actions, a local controller needs {expected} and 2; falling back to pure '
+                'pursuit')
+            return
+        self.model, self.obs_config, self.active = model, meta, 'td3'
+        self.get_logger().info(f'controller: TD3 model {path} '
+                               f"({model.metadata.get('steps', '?')} training steps)")
+
+    def _on_params_changed(self, names: set):
+        if names & {'controller_type', 'model_path'}:
+            self._load_controller()
+        if names & {'lookahead', 'max_linear_speed', 'max_angular_speed', 'goal_tolerance'}:
+            self._pursuit = self._make_pursuit()
+        if 'control_rate' in names:
+            self.destroy_timer(self._timer)
+            self._timer = self.create_timer(1.0 / self.params['control_rate'],
+                                            self.timer_callback)
+
+    # ------------------------------------------------------------------ inputs
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _set_path(self, msg: Path, source: str):
+        frame = msg.header.frame_id
+        if frame and self._odom_frame and frame != self._odom_frame:
+            self.get_logger().error(f'ignoring a {source} in frame "{frame}": odometry is in '
+                                    f'"{self._odom_frame}"')
+            return
+        points = msg_to_points(msg)
+        if len(points) and not np.all(np.isfinite(points)):
+            self.get_logger().error(f'ignoring a {source} with non-finite points')
+            return
+        self._arrived = False
+        if len(points) == 0:
+            self._tracker = None
+            self._pursuit.set_path(points)
+            self.get_logger().info(f'empty {source}: stopping')
+            self._stop()
+            return
+        self._tracker = PathTracker(points)
+        self._pursuit.set_path(points)
+        self._pursuit.tracker = self._tracker
+        self.get_logger().info(f'following a {source} of {len(points)} poses, '
+                               f'{self._tracker.length:.2f} m')
+
+    def route_callback(self, msg: Path):
+        self._route_seen = True
+        self._set_path(msg, 'route')
+
+    def plan_callback(self, msg: Path):
+        if not self._route_seen:
+            self._set_path(msg, 'plan')
+
+    def odom_callback(self, msg: Odometry):
+        x, y, yaw = pose_xy_yaw(msg.pose.pose)
+        v, omega = msg.twist.twist.linear.x, msg.twist.twist.angular.z
+        if not all(math.isfinite(a) for a in (x, y, yaw, v, omega)):
+            self.get_logger().error('non-finite odometry: stopping',
+                                    throttle_duration_sec=1.0)
+            self._pose, self._odom_time = None, None
+            self._stop()
+            return
+        self._pose, self._vel = (x, y, yaw), (v, omega)
+        self._odom_time = self._now()
+        self._odom_frame = msg.header.frame_id
+
+    def scan_callback(self, msg: LaserScan):
+        self._scan = msg
+        self._scan_time = self._now()
+
+    # ------------------------------------------------------------------ control
+    def _stop(self):
+        """Publish one zero Twist (none while already stopped)."""
+        if not self._stopped:
+            self.cmd_pub.publish(Twist())
+            self._stopped = True
+
+    def _publish(self, v: float, omega: float):
+        msg = Twist()
+        msg.linear.x, msg.angular.z = float(v), float(omega)
+        self.cmd_pub.publish(msg)
+        self._stopped = False
+
+    def _scan_arrays(self):
+        """``(ranges, angles)`` of the current scan (angles robot frame, cached per layout)."""
+        scan = self._scan
+        ranges = np.asarray(scan.ranges, dtype=np.float64)
+        key = (len(ranges), scan.angle_min, scan.angle_increment, scan.range_min)
+        if key != self._binner_key:
+            angles = scan.angle_min + scan.angle_increment * np.arange(len(ranges))
+            self._angles = angles
+            self._binner = SectorBinner(angles, self.obs_config['n_sectors'],
+                                        self.obs_config['range_max'], scan.range_min)
+            self._binner_key = key
+        return ranges, self._angles
+
+    def _td3_command(self, target_xy):
+        ranges, angles = self._scan_arrays()
+        c = self.obs_config
+        obs = build_observation(ranges, angles, target_xy, self._vel[0], self._vel[1],
+                                max_linear=c['max_linear'], max_angular=c['max_angular'],
+                                max_target_distance=c['max_target_distance'],
+                                binner=self._binner)
+        action, _ = self.model.predict(obs, deterministic=True)
+        return action_to_command(action, c['max_linear'], c['max_angular'])
+
+    def _blocked_ahead(self, v: float) -> bool:
+        """A reading closer than safety_distance within the travel cone (forward motion)."""
+        d = self.params['safety_distance']
+        if d <= 0.0 or v <= 0.0 or self._scan is None:
+            return False
+        ranges, angles = self._scan_arrays()
+        rel = np.angle(np.exp(1j * angles))
+        valid = np.isfinite(ranges) & (ranges >= self._scan.range_min)
+        return bool(np.any(valid & (np.abs(rel) <= TRAVEL_CONE) & (ranges < d)))
+
+    def timer_callback(self):
+        t0 = time.perf_counter()
+        now = self._now()
+        if self._tracker is None or self._arrived:
+            return self._stop()
+        if self._pose is None or self._odom_time is None or \
+                now - self._odom_time > self.params['odom_timeout']:
+            if not self._stopped:
+                self.get_logger().warning('no recent odometry: stopping')
+            return self._stop()
+        pose = self._pose
+        goal = self._tracker.goal
+        if math.hypot(goal[0] - pose[0], goal[1] - pose[1]) <= self.params['goal_tolerance']:
+            self._arrived = True
+            self.get_logger().info('goal reached')
+            return self._stop()
+        if self.active == 'td3':
+            if self._scan is None or now - self._scan_time > self.params['scan_timeout']:
+                if not self._stopped:
+                    self.get_logger().warning('no recent scan for the TD3 controller: stopping')
+                return self._stop()
+            target = self._tracker.lookahead_point(pose[:2], self.params['lookahead'])
+            v, omega = self._td3_command(to_robot_frame(target, pose))
+        else:
+            v, omega = self._pursuit.command(pose)
+        v = min(max(v, -self.params['max_linear_speed']), self.params['max_linear_speed'])
+        omega = min(max(omega, -self.params['max_angular_speed']),
+                    self.params['max_angular_speed'])
+        if self._blocked_ahead(v):
+            self.get_logger().warning('obstacle within safety_distance ahead: no forward motion',
+                                      throttle_duration_sec=2.0)
+            v = 0.0
+        self._publish(v, omega)
+        self.last_step_s = time.perf_counter() - t0
+
+
+def main(args=None):
+    """Run controller_node until Ctrl-C."""
+    rclpy.init(args=args)
+    node = ControllerNode()
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()
