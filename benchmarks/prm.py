@@ -61,6 +61,17 @@ SEED = 0
 _OMPL_SEEDED = []
 
 
+def clock():
+    """(CPU seconds of this process, wall seconds): CPU time is what a busy machine skews least."""
+    return time.process_time(), time.perf_counter()
+
+
+def since(start):
+    """(CPU, wall) seconds elapsed since ``start = clock()``."""
+    cpu, wall = clock()
+    return cpu - start[0], wall - start[1]
+
+
 def fresh(grid):
     """A copy without cached clearance / tables, so that every timed build pays for them."""
     return OccupancyGrid(grid.data, grid.resolution, grid.origin)
@@ -68,7 +79,7 @@ def fresh(grid):
 
 # ---------------------------------------------------------------------- anchors
 def ompl_prm(inflated, n, k=K, seed=SEED, all_valid=False):
-    """Grow OMPL's PRM to ``n`` milestones on the inflated grid; (Roadmap, build seconds)."""
+    """Grow OMPL's PRM to ``n`` milestones on the inflated grid; (Roadmap, (CPU, wall) s)."""
     import ompl.base as ob
     import ompl.geometric as og
     import ompl.util as ou
@@ -105,9 +116,9 @@ def ompl_prm(inflated, n, k=K, seed=SEED, all_valid=False):
     planner.setMaxNearestNeighbors(k)
     planner.setup()
     ptc = ob.PlannerTerminationCondition(lambda: planner.milestoneCount() >= n)
-    t0 = time.perf_counter()
+    t0 = clock()
     planner.growRoadmapPtc(ptc)
-    seconds = time.perf_counter() - t0
+    seconds = since(t0)
     data = ob.PlannerData(si)
     planner.getPlannerData(data)
     nodes = np.array([[data.getVertex(i).getState()[0], data.getVertex(i).getState()[1]]
@@ -118,7 +129,7 @@ def ompl_prm(inflated, n, k=K, seed=SEED, all_valid=False):
 
 
 def networkx_prm(inflated, n, k=K, seed=SEED):
-    """A PythonRobotics-style PRM: Python loops, a per-edge stepping check, networkx."""
+    """A PythonRobotics-style PRM (Python loops, per-edge stepping check, networkx); s."""
     import networkx as nx
     rng = np.random.default_rng(seed)
     free = inflated.free_mask().tolist()
@@ -140,7 +151,7 @@ def networkx_prm(inflated, n, k=K, seed=SEED):
                 return True
         return False
 
-    t0 = time.perf_counter()
+    t0 = clock()
     sx, sy = [], []
     while len(sx) < n:
         x, y = rng.uniform(xmin, xmax), rng.uniform(ymin, ymax)
@@ -156,7 +167,7 @@ def networkx_prm(inflated, n, k=K, seed=SEED):
             j = int(j)
             if not graph.has_edge(i, j) and not collision(sx[i], sy[i], sx[j], sy[j]):
                 graph.add_edge(i, j, weight=d)
-    seconds = time.perf_counter() - t0
+    seconds = since(t0)
     rm = Roadmap.from_graph(np.c_[sx, sy], np.array(list(graph.edges()), np.int64).reshape(-1, 2))
     return rm, seconds
 
@@ -229,14 +240,15 @@ class Queries:
 
 # ---------------------------------------------------------------------- ours
 def time_ours(raw, n, repeats, **kwargs):
-    """Best-of-``repeats`` build time [s] from a fresh copy of ``raw``, and the roadmap."""
-    best, rm = math.inf, None
+    """Roadmap and best-of-``repeats`` (CPU, wall) build seconds from a fresh copy of ``raw``."""
+    cpu, wall, rm = math.inf, math.inf, None
     for _ in range(repeats):
         grid = fresh(raw)
-        t0 = time.perf_counter()
+        t0 = clock()
         rm = build_prm(grid, n, k=K, seed=SEED, **kwargs)
-        best = min(best, time.perf_counter() - t0)
-    return rm, best
+        c, w = since(t0)
+        cpu, wall = min(cpu, c), min(wall, w)
+    return rm, (cpu, wall)
 
 
 def traced_peak_mb(raw, n, **kwargs):
@@ -291,18 +303,18 @@ def part_maps(cfg, bar):
         for n in cfg['sizes']:
             bar.set_description(f'maps {name} N={n}')
             row = {'map': name, 'n': n}
-            rm, row['ours_s'] = time_ours(raw, n, cfg['repeats'])
+            rm, (row['ours_s'], row['ours_wall_s']) = time_ours(raw, n, cfg['repeats'])
             row['ours_edges'] = rm.n_edges
             row['ours_traced_mb'] = traced_peak_mb(raw, n)
             row['rss_before_mb'], row['rss_after_mb'] = process_rss_mb(path, n)
             row['ours'] = queries.evaluate(rm)
-            _, row['ours_preinflated_s'] = time_ours(queries.inflated, n, cfg['repeats'],
-                                                     robot_radius=0.0)
-            orm, row['ompl_s'] = ompl_prm(queries.inflated, n)
+            _, (row['ours_preinflated_s'], row['ours_preinflated_wall_s']) = time_ours(
+                queries.inflated, n, cfg['repeats'], robot_radius=0.0)
+            orm, (row['ompl_s'], row['ompl_wall_s']) = ompl_prm(queries.inflated, n)
             row['ompl_edges'] = orm.n_edges
             row['ompl'] = queries.evaluate(orm)
             if n <= cfg['nx_max']:
-                nrm, row['nx_s'] = networkx_prm(queries.inflated, n)
+                nrm, (row['nx_s'], row['nx_wall_s']) = networkx_prm(queries.inflated, n)
                 row['nx_edges'] = nrm.n_edges
                 row['nx'] = queries.evaluate(nrm)
             rows.append(row)
@@ -318,15 +330,16 @@ def part_world(cfg, bar):
     out = {'cells': list(world.data.shape), 'occupied': float((world.data == 100).mean()),
            'n': n}
     for sampler in ('uniform', 'passage'):
-        rm, secs = time_ours(world, n, cfg['repeats'], robot_radius=0.0, sampler=sampler)
-        out[f'ours_{sampler}_s'] = secs
+        rm, (out[f'ours_{sampler}_s'], out[f'ours_{sampler}_wall_s']) = time_ours(
+            world, n, cfg['repeats'], robot_radius=0.0, sampler=sampler)
         out[f'ours_{sampler}_edges'] = rm.n_edges
-    orm, out['ompl_callback_s'] = ompl_prm(world, n)
+    orm, (out['ompl_callback_s'], out['ompl_callback_wall_s']) = ompl_prm(world, n)
     out['ompl_callback_edges'] = orm.n_edges
     # OMPL's motion checks sample points; how many of its edges fail our exact check:
     out['ompl_edges_failing_exact_check'] = int(
         (~world.segments_free(orm.nodes[orm.edges[:, 0]], orm.nodes[orm.edges[:, 1]])).sum())
-    arm, out['ompl_all_valid_s'] = ompl_prm(world, n, all_valid=True)
+    arm, (out['ompl_all_valid_s'], out['ompl_all_valid_wall_s']) = ompl_prm(
+        world, n, all_valid=True)
     out['ompl_all_valid_edges'] = arm.n_edges
     bar.update()
     return out
@@ -341,11 +354,11 @@ def part_narrow(cfg, bar):
         queries = Queries(raw, cfg['starts'], cfg['goals'], seed=seed)
         row = {'seed': seed}
         for sampler in SAMPLERS:
-            rm, secs = time_ours(raw, 2000, 1, sampler=sampler)
+            rm, (secs, _) = time_ours(raw, 2000, 1, sampler=sampler)
             row[sampler] = {**queries.evaluate(rm), 'seconds': secs,
                             'components': int(len(np.unique(rm.components())))}
         if seed < cfg['ompl_buildings']:
-            orm, secs = ompl_prm(queries.inflated, 2000)
+            orm, (secs, _) = ompl_prm(queries.inflated, 2000)
             row['ompl'] = {**queries.evaluate(orm), 'seconds': secs,
                            'components': int(len(np.unique(orm.components())))}
         rows.append(row)
@@ -371,44 +384,47 @@ def print_tables(res):
 
 def print_maps(res):
     """Print the real-map speed and query tables."""
-    print('PRM build, k = 10, robot radius 0.2 m (times: best of %d; ours from the raw map, '
-          'inflation included)' % res['config']['repeats'])
-    print(f"{'map':<10}{'N':>7}{'ours s':>9}{'pre-infl':>9}{'OMPL s':>9}{'OMPL/ours':>10}"
-          f"{'nx s':>9}{'nx/ours':>9}{'traced MB':>10}{'RSS MB':>8}")
+    print('PRM build, k = 10, robot radius 0.2 m. CPU seconds (ours: best of %d). "ours": from '
+          'the raw map, inflation included; "pre-infl": ours on the inflated grid that OMPL '
+          'and nx get' % res['config']['repeats'])
+    print(f"{'map':<10}{'N':>7}{'ours s':>8}{'wall s':>8}{'pre-infl':>9}{'OMPL s':>8}"
+          f"{'OMPL/ours':>10}{'nx s':>8}{'nx/ours':>8}{'traced MB':>10}{'RSS MB':>7}")
     for r in res['maps']:
-        print(f"{r['map']:<10}{r['n']:>7}{r['ours_s']:>9.3f}{r['ours_preinflated_s']:>9.3f}"
-              f"{r['ompl_s']:>9.3f}{r['ompl_s'] / r['ours_s']:>9.1f}x"
-              f"{fmt(r.get('nx_s')):>9}"
-              f"{(fmt(r['nx_s'] / r['ours_s'], '.0f') + 'x') if 'nx_s' in r else '-':>9}"
-              f"{r['ours_traced_mb']:>10.0f}{r['rss_after_mb']:>8.0f}")
+        nx_ratio = (fmt(r['nx_s'] / r['ours_s'], '.0f') + 'x') if 'nx_s' in r else '-'
+        print(f"{r['map']:<10}{r['n']:>7}{r['ours_s']:>8.3f}{r['ours_wall_s']:>8.3f}"
+              f"{r['ours_preinflated_s']:>9.3f}{r['ompl_s']:>8.2f}"
+              f"{r['ompl_s'] / r['ours_s']:>9.1f}x{fmt(r.get('nx_s'), '.2f'):>8}{nx_ratio:>8}"
+              f"{r['ours_traced_mb']:>10.0f}{r['rss_after_mb']:>7.0f}")
     print()
-    print('Queries: %d start/goal pairs in one free region; success and roadmap path / '
-          'grid-optimal 8-connected (median)' % (res['config']['starts'] * res['config']['goals']))
-    print(f"{'map':<10}{'N':>7}{'edges':>8}{'ours ok':>9}{'ratio':>7}{'OMPL ok':>9}{'ratio':>7}"
-          f"{'nx ok':>8}{'ratio':>7}")
+    print('Queries: %d start/goal pairs in one free region: success, and roadmap path length '
+          'over the grid-optimal 8-connected one (median)'
+          % (res['config']['starts'] * res['config']['goals']))
+    print(f"{'map':<10}{'N':>7}{'edges':>8}{'OMPL edges':>11}{'ours ok':>9}{'ratio':>7}"
+          f"{'OMPL ok':>9}{'ratio':>7}{'nx ok':>8}{'ratio':>7}")
     for r in res['maps']:
         nx_ = r.get('nx', {})
-        print(f"{r['map']:<10}{r['n']:>7}{r['ours_edges']:>8}"
+        nx_ok = (fmt(100 * nx_['success'], '.1f') + '%') if nx_ else '-'
+        print(f"{r['map']:<10}{r['n']:>7}{r['ours_edges']:>8}{r['ompl_edges']:>11}"
               f"{100 * r['ours']['success']:>8.1f}%{fmt(r['ours'].get('ratio_median')):>7}"
               f"{100 * r['ompl']['success']:>8.1f}%{fmt(r['ompl'].get('ratio_median')):>7}"
-              f"{(fmt(100 * nx_['success'], '.1f') + '%') if nx_ else '-':>8}"
-              f"{fmt(nx_.get('ratio_median')):>7}")
+              f"{nx_ok:>8}{fmt(nx_.get('ratio_median')):>7}")
 
 
 def print_world(w):
     """Print the random-rectangle world comparison."""
     print()
     print(f"World {w['cells'][1]} x {w['cells'][0]} cells, {100 * w['occupied']:.0f}% "
-          f"rectangles, {w['n']} milestones, no inflation")
-    print(f"{'method':<34}{'s':>8}{'edges':>9}{'vs ours (uniform)':>19}")
+          f"rectangles, {w['n']} milestones, no inflation, one-cell edge checks")
+    print(f"{'method':<36}{'CPU s':>7}{'wall s':>8}{'edges':>8}{'/ ours uniform':>16}")
     base = w['ours_uniform_s']
     for label, key in (('ours, uniform sampler', 'ours_uniform'),
-                       ('ours, passage sampler', 'ours_passage'),
+                       ('ours, passage sampler (default)', 'ours_passage'),
                        ('OMPL PRM, Python validity callback', 'ompl_callback'),
                        ('OMPL PRM, C++ all-valid checker', 'ompl_all_valid')):
-        print(f"{label:<34}{w[key + '_s']:>8.3f}{w[key + '_edges']:>9}"
-              f"{w[key + '_s'] / base:>18.2f}x")
-    print(f"OMPL edges that fail the exact check: {w['ompl_edges_failing_exact_check']}")
+        print(f"{label:<36}{w[key + '_s']:>7.3f}{w[key + '_wall_s']:>8.3f}"
+              f"{w[key + '_edges']:>8}{w[key + '_s'] / base:>15.2f}x")
+    print(f"OMPL (callback) edges that our exact check rejects: "
+          f"{w['ompl_edges_failing_exact_check']} of {w['ompl_callback_edges']}")
 
 
 def print_narrow(rows):
@@ -422,7 +438,7 @@ def print_narrow(rows):
             secs = np.median([r[key]['seconds'] for r in rows if key in r])
             label = 'OMPL PRM (uniform)' if key == 'ompl' else f'ours, {key}'
             print(f"{label:<22}{100 * np.mean(vals):>7.1f}% {100 * np.min(vals):>6.1f}%"
-                  f"   ({len(vals)} buildings, {secs:.3f} s per build)")
+                  f"   ({len(vals)} buildings, {secs:.3f} CPU s per build)")
 
 
 def main():

@@ -319,6 +319,10 @@ def _build(grid, params):
         n_narrow = int(round(params['narrow_fraction'] * n))
         narrow = NARROW_SAMPLERS[sampler](blocked, n_narrow, width, rng)
     cells = np.concatenate([_uniform_free(blocked, n - len(narrow), rng), narrow])
+    # Keep every point a hair (1e-6 cell) inside its cell, so that rounding in the
+    # cell -> map frame -> cell round trip can never move a milestone to a neighbour.
+    whole = np.floor(cells)
+    cells = whole + np.clip(cells - whole, 1e-6, 1.0 - 1e-6)
     nodes = inflated.cell_to_world(cells - 0.5)
     k = prm_star_k(n) if params['connection'] == 'prm_star' else params['k']
     tree = cKDTree(nodes)
