@@ -14,7 +14,23 @@ planner_node:
   ros__parameters: {}
 
 decision_node:
-  ros__parameters: {}
+  ros__parameters:
+    solver: value_iteration  # value_iteration, policy_iteration or q_learning (Q-table on RouteEnv)
+    gamma: 1.0               # 1.0: minimise the expected time to the goal
+    tolerance: 1.0e-6        # [s] value iteration accuracy
+    nominal_speed: 0.22      # [m/s] edge length -> travel time
+    blocked_cost: 10.0       # [s] time lost when an edge turns out blocked (MDP failure cost)
+    prior_model: constant    # constant (prior_success) or logistic (1 / (1 + exp(len - mean)))
+    prior_success: 0.95      # prior probability that an edge is open
+    prior_strength: 10.0     # prior weight in pseudo-observations
+    belief_half_life: 300.0  # [s] evidence decays half way back to the prior
+    scan_evidence: 1.0       # blocked pseudo-observations per scan showing an edge blocked
+    traverse_evidence: 1.0   # open pseudo-observations per traversal
+    blocked_belief: 0.5      # below this an edge is reported as believed blocked
+    scan_block_distance: 0.12  # [m] a scan return this close to an edge blocks it
+    scan_min_hits: 3         # returns needed near an edge
+    node_reached_distance: 0.3  # [m] the robot is at a roadmap node this close
+    switch_margin: 0.1       # hysteresis: a new route must save more than 10 %
 
 controller_node:
   ros__parameters:

@@ -1,0 +1,221 @@
+"""decision_node spun for real: follows the plan, detours round a blocked edge, bad input."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from conftest import spin_until, wait_for_subscribers
+from nav_msgs.msg import Odometry, Path
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import LaserScan
+from std_msgs.msg import String
+from visualization_msgs.msg import MarkerArray
+
+from mdp_planner.nodes.conversions import (msg_to_points, path_to_msg, roadmap_to_markers,
+                                           yaw_to_quaternion)
+from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
+
+# Start 0 and goal 3 on a straight corridor 0-1-2-3; a detour 0-4-5-3 about 19 % longer.
+NODES = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [1.0, 0.8], [2.0, 0.8]])
+EDGES = np.array([[0, 1], [1, 2], [2, 3], [0, 4], [4, 5], [3, 5]])
+# The planner's smoothed plan: its interior point is not a roadmap node.
+PLAN = np.array([[0.0, 0.0], [1.5, 0.0], [3.0, 0.0]])
+N_BEAMS = 360
+INC = 2 * math.pi / N_BEAMS
+
+
+class Harness:
+    """A stand-in for map_node, planner_node and sim_node, plus inboxes for the outputs."""
+
+    def __init__(self, executor):
+        import rclpy
+        self.executor = executor
+        self.node = rclpy.create_node('decision_tester')
+        executor.add_node(self.node)
+        n = self.node
+        self.roadmap_pub = n.create_publisher(MarkerArray, 'roadmap', LATCHED)
+        self.plan_pub = n.create_publisher(Path, 'plan', LATCHED)
+        self.odom_pub = n.create_publisher(Odometry, 'odom', RELIABLE)
+        self.scan_pub = n.create_publisher(LaserScan, 'scan', SENSOR)
+        self.routes, self.status = [], []
+        n.create_subscription(Path, 'route', self.routes.append, RELIABLE)
+        n.create_subscription(String, 'decision_status',
+                              lambda m: self.status.append(json.loads(m.data)), RELIABLE)
+
+    def stamp(self):
+        return self.node.get_clock().now().to_msg()
+
+    def publish_world(self, plan=PLAN):
+        self.roadmap_pub.publish(roadmap_to_markers(NODES, EDGES, 'map', self.stamp()))
+        self.plan_pub.publish(path_to_msg(plan, 'map', self.stamp()))
+
+    def publish_odom(self, x=0.0, y=0.0, yaw=0.0):
+        msg = Odometry()
+        msg.header.frame_id = 'map'
+        msg.header.stamp = self.stamp()
+        msg.pose.pose.position.x, msg.pose.pose.position.y = float(x), float(y)
+        msg.pose.pose.orientation = yaw_to_quaternion(yaw)
+        self.odom_pub.publish(msg)
+
+    def publish_scan(self, ranges, angle_max=INC * (N_BEAMS - 1)):
+        msg = LaserScan()
+        msg.header.frame_id = 'base_scan'
+        msg.header.stamp = self.stamp()
+        msg.angle_min, msg.angle_max, msg.angle_increment = 0.0, float(angle_max), INC
+        msg.range_min, msg.range_max = 0.12, 3.5
+        msg.ranges = [float(r) for r in ranges]
+        self.scan_pub.publish(msg)
+
+    def spin_until(self, predicate, timeout=10.0):
+        return spin_until(self.executor, predicate, timeout)
+
+
+def blocker_scan(x=0.5, half_width=0.1):
+    """Ranges seen from (0, 0) facing +x with a thin box across y in [-w, w] at ``x``."""
+    angles = np.arange(N_BEAMS) * INC
+    ranges = np.full(N_BEAMS, np.inf)
+    ahead = np.cos(angles) > 0
+    hit = ahead & (np.abs(x * np.tan(angles)) <= half_width)
+    ranges[hit] = x / np.cos(angles[hit])
+    return ranges
+
+
+@pytest.fixture(params=['value_iteration'])
+def world(executor, request):
+    from mdp_planner.nodes.decision_node import DecisionNode
+    node = DecisionNode(parameter_overrides=[Parameter('scan_evidence', value=2.0),
+                                             Parameter('solver', value=request.param),
+                                             Parameter('q_learning_steps', value=5000)])
+    executor.add_node(node)
+    h = Harness(executor)
+    h.decision = node
+    h.publish_world()
+    assert wait_for_subscribers(executor, h.odom_pub)
+    assert wait_for_subscribers(executor, h.scan_pub)
+    return h
+
+
+def route_points(h):
+    return msg_to_points(h.routes[-1]) if h.routes else None
+
+
+@pytest.mark.parametrize('world', ['value_iteration', 'policy_iteration', 'q_learning'],
+                         indirect=True)
+def test_route_follows_the_plan_then_detours_round_a_blocked_edge(world):
+    h = world
+    h.publish_odom(0.0, 0.0, 0.0)
+    assert h.spin_until(lambda: h.routes and len(h.routes[-1].poses) == len(PLAN))
+    np.testing.assert_allclose(route_points(h), PLAN, atol=1e-9)
+    assert h.routes[-1].header.frame_id == 'map'
+    assert h.spin_until(lambda: h.status and h.status[-1].get('next_edge') == [0, 1])
+    assert h.status[-1]['blocked_edges'] == [] and h.status[-1]['following'] == 'plan'
+    first = len(h.routes)
+
+    detour = np.array([[0.0, 0.0], [1.0, 0.8], [2.0, 0.8], [3.0, 0.0]])
+
+    def switched():
+        pts = route_points(h)
+        return len(h.routes) > first and pts.shape == detour.shape and \
+            np.allclose(pts, detour)
+
+    def named():
+        return h.status and [0, 1] in h.status[-1]['blocked_edges']
+
+    # The robot keeps seeing the box: every scan is more evidence against edge 0-1.
+    for _ in range(100):
+        h.publish_scan(blocker_scan())
+        h.spin_until(lambda: False, timeout=0.05)
+        if switched() and named():
+            break
+    assert h.spin_until(switched, timeout=5.0)
+    assert h.spin_until(named, timeout=5.0)
+    status = h.status[-1]
+    assert status['following'] == 'roadmap'
+    assert status['next_edge'] == [0, 4]
+    assert status['route_nodes'] == [0, 4, 5, 3]
+    assert status['solver'] == h.decision.params['solver'] and status['iterations'] >= 1
+    # Three edges at the prior 0.95, each retried at 10 s a failure (blocked_cost).
+    assert status['mdp_expected_time'] > 0.0
+    assert status['expected_time_to_goal'] == pytest.approx(
+        (2 * math.hypot(1.0, 0.8) + 1.0) / 0.22 + 3 * 0.05 / 0.95 * 10.0, rel=1e-6)
+    # The obstacle is on edge 0-1 only; the detour's edges keep their prior.
+    mean = h.decision.beliefs.mean
+    assert mean[0] < 0.5 and np.all(mean[1:] == pytest.approx(0.95))
+
+
+def test_empty_plan_empties_the_route(world):
+    h = world
+    h.publish_odom(0.0, 0.0, 0.0)
+    assert h.spin_until(lambda: h.routes and len(h.routes[-1].poses) == len(PLAN))
+    h.plan_pub.publish(path_to_msg(np.zeros((0, 2)), 'map', h.stamp()))
+    assert h.spin_until(lambda: len(h.routes[-1].poses) == 0)
+    assert h.spin_until(lambda: h.status[-1]['following'] == 'none')
+    # A new plan brings the route back.
+    h.plan_pub.publish(path_to_msg(PLAN, 'map', h.stamp()))
+    assert h.spin_until(lambda: len(h.routes[-1].poses) == len(PLAN))
+
+
+def test_garbage_scans_are_ignored_with_a_warning(world, capfd):
+    h = world
+    h.publish_odom(0.0, 0.0, 0.0)
+    assert h.spin_until(lambda: h.routes and len(h.routes[-1].poses) == len(PLAN))
+    garbage = [np.full(N_BEAMS, np.nan), np.full(N_BEAMS, np.inf),
+               blocker_scan()[:200], np.full(N_BEAMS, -np.inf)]
+    # Scans are best effort with a short queue: publish at a sensor's pace.
+    for _ in range(3):
+        for ranges in garbage:
+            h.publish_scan(ranges)
+            h.spin_until(lambda: False, timeout=0.02)
+    # A blocker scan whose angle fields disagree with its length is garbage too.
+    h.publish_scan(blocker_scan(), angle_max=math.pi)
+    assert h.spin_until(lambda: h.decision.rejected_scans >= 13)
+    h.spin_until(lambda: False, timeout=0.5)
+    np.testing.assert_allclose(h.decision.beliefs.mean, 0.95)
+    np.testing.assert_allclose(route_points(h), PLAN, atol=1e-9)
+    assert 'ignoring garbage scan' in capfd.readouterr().err
+    # Legal scans with a few inf / NaN beams and nothing near an edge change nothing either.
+    ranges = np.full(N_BEAMS, 3.0)
+    ranges[::3], ranges[1::7] = np.inf, np.nan
+    before = h.decision.rejected_scans
+    h.publish_scan(ranges)
+    h.spin_until(lambda: False, timeout=0.5)
+    assert h.decision.rejected_scans == before
+    np.testing.assert_allclose(h.decision.beliefs.mean, 0.95)
+
+
+def test_traversing_an_edge_raises_its_belief(world):
+    h = world
+    h.publish_odom(0.0, 0.0, 0.0)
+    assert h.spin_until(lambda: h.decision.reached_node == 0)
+    h.publish_odom(1.0, 0.05, 0.0)
+    assert h.spin_until(lambda: h.decision.reached_node == 1)
+    assert h.decision.beliefs.mean[0] > 0.95
+    assert h.spin_until(lambda: h.status and h.status[-1]['current_node'] == 1)
+
+
+def test_parameters_are_validated(world):
+    node = world.decision
+    ok = node.set_parameters([Parameter('solver', value='policy_iteration')])
+    assert ok[0].successful and node.params['solver'] == 'policy_iteration'
+    bad = node.set_parameters([Parameter('solver', value='guessing')])
+    assert not bad[0].successful and node.params['solver'] == 'policy_iteration'
+    bad = node.set_parameters([Parameter('prior_success', value=1.5)])
+    assert not bad[0].successful
+    desc = node.describe_parameter('belief_half_life')
+    assert 'half' in desc.description and desc.floating_point_range[0].from_value > 0
+
+
+def test_parameter_file_section_loads(ros):
+    import yaml
+    from conftest import PARAMS
+
+    from mdp_planner.nodes.decision_node import DecisionNode
+    node = DecisionNode(cli_args=['--ros-args', '--params-file', str(PARAMS)])
+    try:
+        section = yaml.safe_load(PARAMS.read_text())['decision_node']['ros__parameters']
+        for name, value in section.items():
+            assert node.params[name] == pytest.approx(value), name
+        assert node.params['robot_radius'] == 0.2     # from the shared /** section
+    finally:
+        node.destroy_node()
