@@ -308,6 +308,17 @@ def test_cache_hit_miss_and_corrupt_file(tmp_path, monkeypatch, caplog):
     assert Roadmap.load(files[0]).n_nodes == 300
 
 
+def test_cache_keeps_the_most_recently_used(tmp_path, monkeypatch):
+    monkeypatch.setattr(roadmap_module, 'CACHE_MAX_FILES', 2)
+    raw = maps.split_by_wall(2.0, 2.0, 0.1, wall_thickness=0.2)
+    for seed in range(4):
+        build_prm(raw, 20, seed=seed, cache=True, cache_dir=str(tmp_path))
+    assert len(list(tmp_path.glob('prm_*.npz'))) == 2
+    unwritable = tmp_path / 'file'
+    unwritable.write_text('not a directory')
+    assert build_prm(raw, 20, cache=True, cache_dir=str(unwritable)).n_nodes == 20
+
+
 def test_default_cache_dir_follows_xdg(monkeypatch, tmp_path):
     monkeypatch.setenv('XDG_CACHE_HOME', str(tmp_path))
     assert roadmap_module.default_cache_dir() == str(tmp_path / 'mdp_planner' / 'roadmaps')

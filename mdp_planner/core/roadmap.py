@@ -35,6 +35,7 @@ PASSAGE_WIDTH = 1.0  # [m] free width (after inflation) at or below which space 
 BRIDGE_K_FACTOR = 3  # milestones outside the largest component try this many times k
 SAMPLER_ROUNDS = 20  # batches a rejection sampler (gaussian, bridge) may draw
 CACHE_VERSION = 1  # bump when build_prm changes what it builds for the same parameters
+CACHE_MAX_FILES = 64  # roadmaps kept in a cache directory; the least recently used go
 
 
 def default_cache_dir() -> str:
@@ -293,6 +294,7 @@ def build_prm(grid: OccupancyGrid, n_samples: int, k: int = 10, robot_radius: fl
             try:
                 roadmap = Roadmap.load(path)
                 if roadmap.meta == params:
+                    os.utime(path)  # recently used: the last to be pruned
                     return roadmap
             except ValueError as exc:
                 logger.warning('ignoring unreadable roadmap cache %s: %s', path, exc)
@@ -335,13 +337,22 @@ def _build(grid, params):
 
 
 def _store(roadmap, path):
-    """Write atomically (temporary file + rename) so a reader never sees half a file."""
+    """Write atomically (temporary file + rename), then prune the least recently used.
+
+    A reader never sees half a file; a directory we cannot write is a warning, not an error.
+    """
     try:
         os.makedirs(os.path.dirname(path), exist_ok=True)
         fd, tmp = tempfile.mkstemp(suffix='.npz.tmp', dir=os.path.dirname(path))
         os.close(fd)
         roadmap.save(tmp)
         os.replace(tmp, path)
+        folder = os.path.dirname(path)
+        files = [os.path.join(folder, f) for f in os.listdir(folder)
+                 if f.startswith('prm_') and f.endswith('.npz')]
+        files.sort(key=os.path.getmtime)
+        for old in files[:-CACHE_MAX_FILES]:
+            os.remove(old)
     except OSError as exc:
         logger.warning('cannot write roadmap cache %s: %s', path, exc)
 
