@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from mdp_planner.core.roadmap import Roadmap
-from mdp_planner.core.route_mdp import RouteEnv, RouteMDP, should_switch
+from mdp_planner.core.route_mdp import RouteChooser, RouteEnv, RouteMDP, should_switch
 
 
 def geometric_roadmap(n=250, radius=1.3, seed=0):
@@ -146,6 +146,30 @@ def test_hysteresis():
     assert should_switch(111.0, 100.0, 0.1)
     assert not should_switch(np.inf, np.inf, 0.1)
     assert should_switch(np.inf, 100.0, 0.1)
+
+
+def test_route_chooser_follows_the_plan_until_an_edge_is_doubted():
+    chooser = RouteChooser(margin=0.1)
+    rm, p = corridors(0.2)
+    mdp = RouteMDP(rm, 3, success=p, nominal_speed=1.0, failure_cost=10.0)
+    mdp.solve()
+    # Not doubted: the plan (Dijkstra) even though the MDP would detour.
+    np.testing.assert_array_equal(chooser.update(mdp, 0, doubted=False), [0, 1, 3])
+    assert chooser.mode == 'plan'
+    np.testing.assert_array_equal(chooser.update(mdp, 0, doubted=True), [0, 2, 3])
+    assert chooser.mode == 'roadmap' and chooser.switched[0] > chooser.switched[1]
+    # A slightly better plan later is not worth switching back for (hysteresis) ...
+    rm, p = corridors(0.5)
+    mdp = RouteMDP(rm, 3, success=p, nominal_speed=1.0, failure_cost=3.0)
+    mdp.solve()
+    assert mdp.route_time([0, 1, 3]) < mdp.route_time([0, 2, 3])
+    assert mdp.route_time([0, 2, 3]) < 1.1 * mdp.route_time([0, 1, 3])
+    np.testing.assert_array_equal(chooser.update(mdp, 0, doubted=True), [0, 2, 3])
+    # ... but the robot moves on along its route.
+    np.testing.assert_array_equal(chooser.update(mdp, 2, doubted=True), [2, 3])
+    chooser.reset()
+    np.testing.assert_array_equal(chooser.update(mdp, 0, doubted=True), [0, 1, 3])
+    assert chooser.mode == 'plan'
 
 
 def test_bad_inputs():

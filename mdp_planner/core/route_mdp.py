@@ -268,6 +268,66 @@ def should_switch(current_time: float, candidate_time: float, margin: float) -> 
     return bool(current_time > (1.0 + margin) * candidate_time)
 
 
+class RouteChooser:
+    """Which route to follow: the plan, or the MDP's most likely route, with hysteresis.
+
+    The decision_node's rule, kept here so that the graph-level benchmark runs the very
+    same code. ``mode`` is ``'plan'`` (follow the global plan, whose roadmap route from
+    the current node is the Dijkstra route) or ``'roadmap'`` (follow ``route``, a node
+    list). While no edge carries blocking evidence the plan is followed as it is; once
+    one does, the route switches only to a route faster by more than ``margin``
+    (:func:`should_switch`).
+    """
+
+    def __init__(self, margin: float = 0.1):
+        self.margin = float(margin)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to following the plan (a new plan arrived)."""
+        self.mode = 'plan'
+        self.route = np.zeros(0, dtype=np.int64)
+        self.switched = None          # (time before, time after) of the last switch
+
+    def update(self, mdp: RouteMDP, current: int, doubted: bool,
+               near_plan: bool = True) -> np.ndarray:
+        """Decide at node ``current``; returns the node route now followed.
+
+        ``doubted``: some edge's belief is below its prior. ``near_plan``: the robot is
+        still on the plan, so going back to it is a short step.
+        """
+        self.switched = None
+        plan_route = mdp.shortest_route(current)
+        if not doubted:
+            if self.mode == 'roadmap' and not near_plan:
+                self.route = plan_route           # Dijkstra from here: the plan, replanned
+            else:
+                self.mode = 'plan'
+            return self.followed(plan_route)
+        candidate = mdp.most_likely_route(current)
+        if len(candidate) == 0 or candidate[-1] != mdp.goal:
+            candidate = plan_route                # e.g. an untrained Q-table that cycles
+        t_candidate = mdp.route_time(candidate)
+        if self.mode == 'plan':
+            t_current = mdp.route_time(plan_route)
+        else:
+            here = np.flatnonzero(self.route == current)
+            self.route = self.route[here[0]:] if len(here) else np.zeros(0, np.int64)
+            t_current = mdp.route_time(self.route) if len(self.route) else np.inf
+        if should_switch(t_current, t_candidate, self.margin):
+            same = np.array_equal(candidate, plan_route)
+            self.mode = 'plan' if same and (self.mode == 'plan' or near_plan) else 'roadmap'
+            self.route = candidate
+            self.switched = (t_current, t_candidate)
+        elif self.mode == 'roadmap' and len(self.route) == 0:
+            self.route = candidate
+        return self.followed(plan_route)
+
+    def followed(self, plan_route) -> np.ndarray:
+        """The node route being followed, given the plan's (Dijkstra) route from here."""
+        return plan_route if self.mode == 'plan' else self.route
+
+
 # ---------------------------------------------------------------------- gymnasium env
 class RouteEnv(gym.Env):
     """Gymnasium env over a :class:`RouteMDP`: learn the route policy by driving it.

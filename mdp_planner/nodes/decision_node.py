@@ -44,7 +44,7 @@ from mdp_planner.core.beliefs import EdgeBeliefs, blocked_edges, check_scan, sca
 from mdp_planner.core.mdp import logistic_prior
 from mdp_planner.core.qlearning import QLearning
 from mdp_planner.core.roadmap import Roadmap
-from mdp_planner.core.route_mdp import RouteEnv, RouteMDP, should_switch
+from mdp_planner.core.route_mdp import RouteChooser, RouteEnv, RouteMDP
 from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_grid, msg_to_points,
                                            path_to_msg, pose_xy_yaw)
 from mdp_planner.nodes.parameters import Param, ParameterSet
@@ -144,8 +144,8 @@ class DecisionNode(Node):
         self.pose = None
         self.current_node = None
         self.reached_node = None
-        self.mode = 'plan'
-        self.roadmap_route = np.zeros(0, dtype=np.int64)
+        self.chooser = RouteChooser()
+        self.followed = np.zeros(0, dtype=np.int64)
         self.last_route_key = None
         self.last_status = {}
         self._solved_mean = None
@@ -322,8 +322,7 @@ class DecisionNode(Node):
 
     def _set_plan(self, plan, p):
         self.plan = plan
-        self.mode = 'plan'
-        self.roadmap_route = np.zeros(0, dtype=np.int64)
+        self.chooser.reset()
         self.last_route_key = None
         self._need_solve = True
         if len(plan) == 0:
@@ -427,39 +426,16 @@ class DecisionNode(Node):
 
     # ------------------------------------------------------------------ deciding
     def _decide(self, p):
-        mdp, c = self.route_mdp, self.current_node
-        if c is None:
-            return
-        plan_route = mdp.shortest_route(c)
-        if not self.beliefs.below_prior().any():
-            if self.mode == 'roadmap' and not self._near_plan(p):
-                self.roadmap_route = plan_route
-            else:
-                self.mode = 'plan'
-            return
-        candidate = mdp.most_likely_route(c)
-        if len(candidate) == 0 or candidate[-1] != mdp.goal:
-            candidate, t_candidate = plan_route, mdp.route_time(plan_route)
-        else:
-            t_candidate = mdp.route_time(candidate)
-        if self.mode == 'plan':
-            t_current = mdp.route_time(plan_route)
-        else:
-            here = np.flatnonzero(self.roadmap_route == c)
-            self.roadmap_route = (self.roadmap_route[here[0]:] if len(here)
-                                  else np.zeros(0, dtype=np.int64))
-            t_current = (mdp.route_time(self.roadmap_route) if len(self.roadmap_route)
-                         else math.inf)
-        if should_switch(t_current, t_candidate, p['switch_margin']):
-            same = np.array_equal(candidate, plan_route)
-            self.mode = 'plan' if same and (self.mode == 'plan' or self._near_plan(p)) \
-                else 'roadmap'
-            self.roadmap_route = candidate
+        chooser = self.chooser
+        chooser.margin = p['switch_margin']
+        self.followed = chooser.update(self.route_mdp, self.current_node,
+                                       doubted=bool(self.beliefs.below_prior().any()),
+                                       near_plan=self._near_plan(p))
+        if chooser.switched is not None:
+            before, after = chooser.switched
             self.get_logger().info(
-                f'route switch: expected {t_current:.1f} s -> {t_candidate:.1f} s '
-                f'({"plan" if self.mode == "plan" else "roadmap route"})')
-        elif self.mode == 'roadmap' and len(self.roadmap_route) == 0:
-            self.mode, self.roadmap_route = 'roadmap', candidate
+                f'route switch: expected {before:.1f} s -> {after:.1f} s '
+                f'({"plan" if chooser.mode == "plan" else "roadmap route"})')
 
     def _near_plan(self, p) -> bool:
         if self.pose is None or len(self.plan) == 0:
@@ -470,13 +446,13 @@ class DecisionNode(Node):
         plan = self.plan
         nodes = self.roadmap.nodes
         robot = self.pose[:2] if self.pose is not None else None
-        if self.mode == 'plan':
+        if self.chooser.mode == 'plan':
             if robot is None:
                 return plan, ('plan', -1)
             i = _nearest_segment(robot, plan)
             rest = plan[i + 1:]
             return np.vstack([robot, rest]), ('plan', i)
-        route = self.roadmap_route
+        route = self.followed
         pts = nodes[route]
         if robot is not None and len(route) >= 2 and (
                 np.linalg.norm(robot - pts[0]) <= self.params['node_reached_distance']
@@ -491,8 +467,7 @@ class DecisionNode(Node):
     def _publish_route(self, p):
         points, key = self._route_points()
         mdp = self.route_mdp
-        route_nodes = (mdp.shortest_route(self.current_node) if self.mode == 'plan'
-                       else self.roadmap_route)
+        route_nodes = self.followed
         key = (key, self.current_node)
         if key != self.last_route_key:
             self.last_route_key = key
@@ -503,7 +478,7 @@ class DecisionNode(Node):
         status = {
             'current_node': int(self.current_node),
             'goal_node': int(self.goal_node),
-            'following': self.mode,
+            'following': self.chooser.mode,
             'route_nodes': [int(v) for v in route_nodes],
             'next_edge': ([int(route_nodes[0]), int(route_nodes[1])]
                           if len(route_nodes) >= 2 else None),
