@@ -6,15 +6,19 @@ Three parts, all in one run so that the ratios compare like with like on a busy 
             milestones (k = 10, robot radius 0.2 m): build time (best of 3, from the raw
             map, inflation included), peak memory (tracemalloc peak of the build, and the
             peak RSS of a fresh process that loads the map and builds), query success on
-            500 random start/goal pairs in the same free region (4-connected component of
-            the inflated grid; 20 starts x 25 goals) and the roadmap path length over the
-            grid-optimal 8-connected length (no corner cutting). Side by side: OMPL's PRM
+            500 random start/goal pairs in the same free region (a 4-connected component
+            of the inflated grid, of 1 m^2 or more; 20 starts x 25 goals) and the roadmap
+            path length over the grid-optimal 8-connected one (no corner cutting). CPU
+            seconds, which a busy machine skews least (wall seconds in the JSON). Side by
+            side: OMPL's PRM
             (``ompl.geometric.PRM``, a Python state-validity callback on the same inflated
             grid, motion checks every cell, grown with ``growRoadmapPtc`` to the same
             milestone count) and a plain networkx PRM in the PythonRobotics style (Python
             loops, a per-edge stepping collision check at a quarter cell).
 ``world``   the issue's 100 m x 100 m world (2000 x 2000 cells, 30% random rectangles),
-            10,000 milestones, no inflation: ours against OMPL with the Python callback
+            10,000 milestones, no inflation, k = 10 (and ours with k = 18, about OMPL's
+            edge count: OMPL joins each new milestone to k earlier ones, we take the union
+            of everyone's k nearest): ours against OMPL with the Python callback
             (target: >= 15x faster) and against OMPL with its C++ all-valid checker, which
             is the cost of its graph building alone (target: within 1.5x).
 ``narrow``  4 x 6 rooms of 5 m with 0.7 m doors (robot radius 0.2 m: 0.3 m free), a random
@@ -58,6 +62,7 @@ from mdp_planner.core.roadmap import SAMPLERS, Roadmap, build_prm  # noqa: E402
 RADIUS = 0.2  # [m] robot radius, as in config/params.yaml
 K = 10  # neighbours per milestone, every method
 SEED = 0
+MIN_REGION_AREA = 1.0  # [m^2] smallest free region a query may start in
 _OMPL_SEEDED = []
 
 
@@ -174,14 +179,18 @@ def networkx_prm(inflated, n, k=K, seed=SEED):
 
 # ---------------------------------------------------------------------- queries
 class Queries:
-    """Start/goal pairs in one free region of the inflated grid and their grid-optimal length."""
+    """Start/goal pairs in one free region (>= 1 m^2) of the inflated grid; optimal lengths."""
 
     def __init__(self, raw, starts, goals_per_start, seed=123, optimal=True):
         self.inflated = raw.inflate(RADIUS)
         free = self.inflated.free_mask()
         labels, _ = ndimage.label(free)  # 4-connected regions
         flat = labels.ravel()
-        cells = np.flatnonzero(flat)
+        # Inflation leaves pockets of a few cells; queries start in regions of >= 1 m^2.
+        area = np.bincount(flat) * self.inflated.resolution ** 2
+        big = area >= MIN_REGION_AREA
+        big[0] = False
+        cells = np.flatnonzero(big[flat])
         rng = np.random.default_rng(seed)
         start = cells[rng.integers(0, len(cells), starts)]
         goal = np.empty((starts, goals_per_start), np.int64)
@@ -239,13 +248,13 @@ class Queries:
 
 
 # ---------------------------------------------------------------------- ours
-def time_ours(raw, n, repeats, **kwargs):
+def time_ours(raw, n, repeats, k=K, **kwargs):
     """Roadmap and best-of-``repeats`` (CPU, wall) build seconds from a fresh copy of ``raw``."""
     cpu, wall, rm = math.inf, math.inf, None
     for _ in range(repeats):
         grid = fresh(raw)
         t0 = clock()
-        rm = build_prm(grid, n, k=K, seed=SEED, **kwargs)
+        rm = build_prm(grid, n, k=k, seed=SEED, **kwargs)
         c, w = since(t0)
         cpu, wall = min(cpu, c), min(wall, w)
     return rm, (cpu, wall)
@@ -329,10 +338,11 @@ def part_world(cfg, bar):
     n = cfg['world_n']
     out = {'cells': list(world.data.shape), 'occupied': float((world.data == 100).mean()),
            'n': n}
-    for sampler in ('uniform', 'passage'):
-        rm, (out[f'ours_{sampler}_s'], out[f'ours_{sampler}_wall_s']) = time_ours(
-            world, n, cfg['repeats'], robot_radius=0.0, sampler=sampler)
-        out[f'ours_{sampler}_edges'] = rm.n_edges
+    for key, kwargs in (('uniform', {'sampler': 'uniform'}), ('passage', {}),
+                        ('uniform_k18', {'sampler': 'uniform', 'k': 18})):
+        rm, (out[f'ours_{key}_s'], out[f'ours_{key}_wall_s']) = time_ours(
+            world, n, cfg['repeats'], robot_radius=0.0, **kwargs)
+        out[f'ours_{key}_edges'] = rm.n_edges
     orm, (out['ompl_callback_s'], out['ompl_callback_wall_s']) = ompl_prm(world, n)
     out['ompl_callback_edges'] = orm.n_edges
     # OMPL's motion checks sample points; how many of its edges fail our exact check:
@@ -419,6 +429,7 @@ def print_world(w):
     base = w['ours_uniform_s']
     for label, key in (('ours, uniform sampler', 'ours_uniform'),
                        ('ours, passage sampler (default)', 'ours_passage'),
+                       ('ours, uniform, k = 18 (~OMPL edges)', 'ours_uniform_k18'),
                        ('OMPL PRM, Python validity callback', 'ompl_callback'),
                        ('OMPL PRM, C++ all-valid checker', 'ompl_all_valid')):
         print(f"{label:<36}{w[key + '_s']:>7.3f}{w[key + '_wall_s']:>8.3f}"
