@@ -30,6 +30,7 @@ logger = logging.getLogger(__name__)
 
 CONNECTIONS = ('knn', 'prm_star')
 SAMPLERS = ('uniform', 'gaussian', 'bridge', 'passage')
+DEFAULT_SAMPLER = 'passage'  # the only one at >= 99% query success through 0.7 m doors
 NARROW_FRACTION = 0.2  # share of the milestones a narrow-passage sampler places
 PASSAGE_WIDTH = 1.0  # [m] free width (after inflation) at or below which space is narrow
 BRIDGE_K_FACTOR = 3  # milestones outside the largest component try this many times k
@@ -227,7 +228,7 @@ def prm_star_k(n: int, dim: int = 2) -> int:
 
 
 def build_prm(grid: OccupancyGrid, n_samples: int, k: int = 10, robot_radius: float = 0.2,
-              seed: int = 0, connection: str = 'knn', sampler: str = 'passage',
+              seed: int = 0, connection: str = 'knn', sampler: str = DEFAULT_SAMPLER,
               max_edge_length: float = math.inf, allow_unknown: bool = False,
               narrow_fraction: float = NARROW_FRACTION, passage_width: float = PASSAGE_WIDTH,
               cache: bool = False, cache_dir=None) -> Roadmap:
