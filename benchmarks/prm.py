@@ -22,9 +22,9 @@ Three parts, all in one run so that the ratios compare like with like on a busy 
             (target: >= 15x faster) and against OMPL with its C++ all-valid checker, which
             is the cost of its graph building alone (target: within 1.5x).
 ``narrow``  4 x 6 rooms of 5 m with 0.7 m doors (robot radius 0.2 m: 0.3 m free), a random
-            spanning tree of doors (every door is on some route), N = 2,000: query success
-            of each sampler over several generated buildings (target >= 99%), with OMPL's
-            PRM (uniform sampling) beside them.
+            spanning tree of doors (every door is on some route), N = 1,000 and 2,000:
+            query success of each sampler over 10 generated buildings (target >= 99% at
+            2,000), with OMPL's PRM (uniform sampling, N = 2,000) beside them.
 
 ``--quick``: N = 1,000 / 2,000, 200 query pairs, 3 buildings, one repeat.
 Results go to ``benchmarks/results/prm.json`` (``prm_quick.json`` with ``--quick``).
@@ -62,6 +62,7 @@ from mdp_planner.core.roadmap import SAMPLERS, Roadmap, build_prm  # noqa: E402
 RADIUS = 0.2  # [m] robot radius, as in config/params.yaml
 K = 10  # neighbours per milestone, every method
 SEED = 0
+NARROW_SIZES = (1000, 2000)  # milestones in the rooms-and-doors part
 MIN_REGION_AREA = 1.0  # [m^2] smallest free region a query may start in
 _OMPL_SEEDED = []
 
@@ -363,9 +364,11 @@ def part_narrow(cfg, bar):
         raw = maps.rooms_and_doors(4, 6, 5.0, 0.7, 0.05, seed=seed)
         queries = Queries(raw, cfg['starts'], cfg['goals'], seed=seed)
         row = {'seed': seed}
-        for sampler in SAMPLERS:
-            rm, (secs, _) = time_ours(raw, 2000, 1, sampler=sampler)
-            row[sampler] = {**queries.evaluate(rm), 'seconds': secs,
+        for n in NARROW_SIZES:
+            for sampler in SAMPLERS:
+                rm, (secs, _) = time_ours(raw, n, 1, sampler=sampler)
+                key = sampler if n == 2000 else f'{sampler}_{n}'
+                row[key] = {**queries.evaluate(rm), 'seconds': secs,
                             'components': int(len(np.unique(rm.components())))}
         if seed < cfg['ompl_buildings']:
             orm, (secs, _) = ompl_prm(queries.inflated, 2000)
@@ -441,15 +444,20 @@ def print_world(w):
 def print_narrow(rows):
     """Print query success per sampler on the rooms-and-doors buildings."""
     print()
-    print('Rooms and doors: 4 x 6 rooms of 5 m, 0.7 m doors, N = 2000, %d buildings '
-          '(query success: mean / worst)' % len(rows))
-    for key in list(SAMPLERS) + ['ompl']:
-        vals = [r[key]['success'] for r in rows if key in r]
-        if vals:
-            secs = np.median([r[key]['seconds'] for r in rows if key in r])
-            label = 'OMPL PRM (uniform)' if key == 'ompl' else f'ours, {key}'
-            print(f"{label:<22}{100 * np.mean(vals):>7.1f}% {100 * np.min(vals):>6.1f}%"
-                  f"   ({len(vals)} buildings, {secs:.3f} CPU s per build)")
+    print('Rooms and doors: 4 x 6 rooms of 5 m, 0.7 m doors, %d buildings; query success, '
+          'mean / worst building' % len(rows))
+    print(f"{'':<22}{'N = 1000':>16}{'N = 2000':>16}{'CPU s (2000)':>14}")
+    for name in list(SAMPLERS) + ['ompl']:
+        cols = []
+        for key in (f'{name}_1000', name):
+            vals = [r[key]['success'] for r in rows if key in r]
+            cols.append(f'{100 * np.mean(vals):>7.1f}% {100 * np.min(vals):>6.1f}%'
+                        if vals else f"{'-':>15}")
+        secs = [r[name]['seconds'] for r in rows if name in r]
+        label = 'OMPL PRM (uniform)' if name == 'ompl' else f'ours, {name}'
+        n = len(secs)
+        print(f"{label:<22}{cols[0]:>16}{cols[1]:>16}{np.median(secs):>14.3f}"
+              + (f'   ({n} buildings)' if n != len(rows) else ''))
 
 
 def main():

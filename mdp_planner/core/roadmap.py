@@ -30,7 +30,7 @@ logger = logging.getLogger(__name__)
 
 CONNECTIONS = ('knn', 'prm_star')
 SAMPLERS = ('uniform', 'gaussian', 'bridge', 'passage')
-DEFAULT_SAMPLER = 'passage'  # the only one at >= 99% query success through 0.7 m doors
+DEFAULT_SAMPLER = 'passage'  # the most reliable through 0.7 m doors (benchmarks/prm.py)
 NARROW_FRACTION = 0.2  # share of the milestones a narrow-passage sampler places
 PASSAGE_WIDTH = 1.0  # [m] free width (after inflation) at or below which space is narrow
 BRIDGE_K_FACTOR = 3  # milestones outside the largest component try this many times k
