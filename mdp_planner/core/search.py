@@ -445,17 +445,18 @@ class _Buckets:
 
 
 # ---------------------------------------------------------------------- public searches
-def dijkstra(graph: Graph, source, target=None):
+def dijkstra(graph: Graph, source, target=None, limit: float = math.inf):
     """Dijkstra from ``source``: the path to ``target``, or the full tree when it is None.
 
     ``source`` / ``target`` are node ids or :class:`Attachment` points. Returns a
     :class:`PathResult` (single pair, bidirectional with early exit) or a
-    :class:`ShortestPathTree` (distances and predecessors of every node).
+    :class:`ShortestPathTree` (distances and predecessors of every node; with a finite
+    ``limit`` only of the nodes within that cost, the rest inf).
     """
     if target is None:
         if isinstance(source, Attachment):
             raise ValueError('a full tree needs a node id as its source')
-        return _tree(graph, int(source), unweighted=False)
+        return _tree(graph, int(source), unweighted=False, limit=limit)
     return shortest_path(graph, source, target, 'dijkstra')
 
 
@@ -560,11 +561,12 @@ def _walk(pred, start, stop):
     return out
 
 
-def _tree(graph, source, unweighted):
+def _tree(graph, source, unweighted, limit=math.inf):
     n = graph.n_nodes
     s = int(graph._to_internal(np.array([source]))[0])
     dist, pred = csgraph.dijkstra(graph._fwd.base(n, graph.nnz), directed=True, indices=s,
-                                  return_predecessors=True, unweighted=unweighted)
+                                  return_predecessors=True, unweighted=unweighted,
+                                  limit=float(limit))
     pred = pred.astype(np.int64)
     ok = pred >= 0
     ext_pred = np.full(n, -1, np.int64)
@@ -751,8 +753,10 @@ def _astar_pair(graph, src, dst, direct_cost, s_pt, t_pt):
             return path, best + h_s
         if math.isfinite(best):
             slack = best
-        elif slack > 1e300:
-            return None, math.inf
+        elif math.isinf(slack):
+            return None, math.inf  # an unlimited search over every node found nothing
+        elif k == n:
+            slack = math.inf
         else:
             slack *= 4.0
 
@@ -1176,7 +1180,7 @@ class GlobalPlanner:
                     f'{name} ({p[0]:.3f}, {p[1]:.3f}) is in an obstacle (inflated by '
                     f'{s.robot_radius} m) and no free cell is within goal_tolerance '
                     f'{s.goal_tolerance} m'))
-            if snapped is not p:
+            if not np.array_equal(snapped, p):
                 notes.append(f'{name} ({p[0]:.3f}, {p[1]:.3f}) is in an obstacle: moved '
                              f'{float(np.hypot(*(snapped - p))):.3f} m to '
                              f'({snapped[0]:.3f}, {snapped[1]:.3f})')
@@ -1211,8 +1215,9 @@ class GlobalPlanner:
         if not math.isfinite(direct):
             for name, att, p in (('start', a, start), ('goal', b, goal)):
                 if len(att.nodes) == 0:
-                    return None, (f'{name} ({p[0]:.3f}, {p[1]:.3f}) sees no roadmap node '
-                                  f'(no collision-free straight line to any of them)')
+                    return None, (f'goal is unreachable: the {name} ({p[0]:.3f}, '
+                                  f'{p[1]:.3f}) sees no roadmap node (no collision-free '
+                                  f'straight line to any of them)')
         r = shortest_path(g, a, b, s.algorithm, direct)
         if not r.found:
             return None, ('goal is unreachable from the start: they lie in different '
