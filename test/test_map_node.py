@@ -114,7 +114,7 @@ def test_runtime_map_change_and_bad_file(executor, map_node, tmp_path):
 
 
 def test_bad_roadmap_parameters_rejected(map_node):
-    for name, value in (('n_samples', 0), ('k_neighbors', 0), ('robot_radius', -0.1),
+    for name, value in (('n_samples', -1), ('k_neighbors', 0), ('robot_radius', -0.1),
                         ('connection', 'nearest'), ('max_edge_length', 0.0)):
         result = map_node.set_parameters([Parameter(name, value=value)])[0]
         assert not result.successful, name
@@ -149,3 +149,11 @@ def test_all_occupied_map_gives_empty_roadmap(executor, tmp_path):
     assert spin_until(executor, lambda: inbox.last is not None, timeout=10.0)
     nodes, edges = markers_to_graph(inbox.last)
     assert len(nodes) == 0 and len(edges) == 0
+
+
+def test_auto_sample_count_grows_with_free_area():
+    from mdp_planner.nodes.map_node import AUTO_RANGE, auto_samples
+    small = auto_samples(OccupancyGrid.from_yaml(str(DEFAULT_MAP)), 0.2, False)
+    large = auto_samples(OccupancyGrid.from_yaml(str(MAPS / 'warehouse.yaml')), 0.2, False)
+    assert AUTO_RANGE[0] <= small < large <= AUTO_RANGE[1]
+    assert 500 < small < 1000 and 5000 < large < 9000

@@ -23,12 +23,27 @@ from visualization_msgs.msg import MarkerArray
 
 from mdp_planner import package_paths
 from mdp_planner.core.occupancy import MapLoadError, OccupancyGrid
-from mdp_planner.core.roadmap import CONNECTIONS, SAMPLERS, build_prm
+from mdp_planner.core.roadmap import (CONNECTIONS, DEFAULT_SAMPLER, NARROW_FRACTION,
+                                      PASSAGE_WIDTH, SAMPLERS, build_prm)
 from mdp_planner.nodes.conversions import grid_to_msg, roadmap_to_markers
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED
 
 MAP_PARAMS = {'yaml_filename', 'keepout_filename', 'frame_id'}
+AUTO_PER_SQRT_M2 = 200.0     # milestones per sqrt(m^2) of free space when n_samples is 0
+AUTO_RANGE = (300, 20000)
+
+
+def auto_samples(grid: OccupancyGrid, robot_radius: float, allow_unknown: bool) -> int:
+    """Milestone count that grows with the square root of the free area [m^2].
+
+    Large maps are mostly open space where few milestones do; small maps need a dense
+    roadmap so the decision layer has detours (tb3_sandbox: ~14 m^2 -> 740, warehouse:
+    ~1200 m^2 -> 6900).
+    """
+    free = grid.inflate(robot_radius, allow_unknown).free_mask(allow_unknown).sum()
+    area = float(free) * grid.resolution ** 2
+    return int(np.clip(AUTO_PER_SQRT_M2 * np.sqrt(area), *AUTO_RANGE))
 
 
 class MapNode(Node):
@@ -57,13 +72,22 @@ class MapNode(Node):
             Param('robot_radius', 0.2, 'Robot radius [m] the roadmap inflates obstacles by',
                   low=0.0, high=5.0),
             Param('allow_unknown', False, 'Let the roadmap cross unknown cells'),
-            Param('n_samples', 1500, 'Roadmap milestones to sample', low=1, high=1_000_000),
+            Param('n_samples', 0, 'Roadmap milestones to sample; 0 = by free area, '
+                  f'{AUTO_PER_SQRT_M2:.0f} x sqrt(free m^2) within {AUTO_RANGE}',
+                  low=0, high=1_000_000),
             Param('k_neighbors', 10, 'Neighbours each milestone tries to connect to (knn)',
                   low=1, high=100),
             Param('connection', 'knn', 'Connection rule: k nearest, or PRM* '
                   '(k = e(1 + 1/d) log n, Karaman & Frazzoli 2011)',
                   choices=CONNECTIONS),
-            Param('sampler', SAMPLERS[0], 'Milestone sampler', choices=SAMPLERS),
+            Param('sampler', DEFAULT_SAMPLER, 'Milestone sampler; passage, bridge and gaussian '
+                  'add milestones in doors and narrow corridors', choices=SAMPLERS),
+            Param('narrow_fraction', NARROW_FRACTION, 'Share of milestones the narrow-passage '
+                  'sampler places', low=0.0, high=1.0),
+            Param('passage_width', PASSAGE_WIDTH, 'Free width [m] (after inflation) at or '
+                  'below which space counts as a narrow passage', low=0.05, high=10.0),
+            Param('use_cache', True, 'Reuse a roadmap built before for the same map and '
+                  'parameters (~/.cache/mdp_planner/roadmaps)'),
             Param('max_edge_length', 5.0, 'Longest roadmap edge [m]', low=0.01, high=1000.0),
             Param('seed', 0, 'Random seed of the roadmap (same seed, same roadmap)',
                   low=0, high=2**31 - 1),
@@ -132,12 +156,16 @@ class MapNode(Node):
     def _build_roadmap(self, generation, grid, values):
         try:
             t0 = time.perf_counter()
+            n = values['n_samples'] or auto_samples(grid, values['robot_radius'],
+                                                    values['allow_unknown'])
             roadmap = build_prm(
-                grid, n_samples=values['n_samples'], k=values['k_neighbors'],
+                grid, n_samples=n, k=values['k_neighbors'],
                 robot_radius=values['robot_radius'], seed=values['seed'],
                 connection=values['connection'], sampler=values['sampler'],
                 max_edge_length=values['max_edge_length'],
-                allow_unknown=values['allow_unknown'])
+                allow_unknown=values['allow_unknown'],
+                narrow_fraction=values['narrow_fraction'],
+                passage_width=values['passage_width'], cache=values['use_cache'])
             elapsed = time.perf_counter() - t0
         except Exception as exc:  # a failed build must never kill the node
             self.get_logger().error(f'roadmap build failed: {exc}')
