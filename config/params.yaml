@@ -23,7 +23,7 @@ decision_node:
     prior_model: constant    # constant (prior_success) or logistic (1 / (1 + exp(len - mean)))
     prior_success: 0.95      # prior probability that an edge is open
     prior_strength: 10.0     # prior weight in pseudo-observations
-    belief_half_life: 300.0  # [s] evidence decays half way back to the prior
+    belief_half_life: 3600.0 # [s] evidence decays half way back to the prior (a door stays shut)
     scan_evidence: 1.0       # blocked pseudo-observations per scan showing an edge blocked
     traverse_evidence: 1.0   # open pseudo-observations per traversal
     blocked_belief: 0.5      # below this an edge is reported as believed blocked

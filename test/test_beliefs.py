@@ -127,3 +127,19 @@ def test_blocking_test_scales_to_a_big_roadmap():
     hit_all, _ = blocked_edges(pts, nodes, edges, 0.12, 1)
     hit_near, _ = blocked_edges(pts, nodes, edges, 0.12, 1, center=(42.5, 42.5), radius=5.0)
     np.testing.assert_array_equal(hit_all, hit_near)
+
+
+def test_returns_on_mapped_walls_and_the_map_border_are_not_news():
+    from mdp_planner.core.beliefs import MappedObstacles
+    from mdp_planner.core.occupancy import OccupancyGrid
+    data = np.zeros((40, 60), dtype=np.int8)          # 3 m x 2 m at 5 cm
+    data[:, 30] = 100                                  # a wall at x = 1.5 m
+    grid = OccupancyGrid(data, 0.05, (0.0, 0.0, 0.0))
+    mapped = MappedObstacles(grid)
+    pts = np.array([[1.52, 1.0],      # on the wall
+                    [1.49, 1.0],      # its face, in the free cell beside it
+                    [0.8, 1.0],       # open floor: a new obstacle
+                    [2.0, -1e-9],     # the border (the simulator walls it off)
+                    [2.0, 1e-7],      # numerically inside, still the border
+                    [5.0, 1.0]])      # outside the map
+    np.testing.assert_array_equal(mapped(pts), [True, True, False, True, True, True])

@@ -219,3 +219,42 @@ def test_parameter_file_section_loads(ros):
         assert node.params['robot_radius'] == 0.2     # from the shared /** section
     finally:
         node.destroy_node()
+
+
+def border_scan():
+    """From (0, 0) facing +x: returns on the line y = -0.1 (the map's lower border)."""
+    angles = np.arange(N_BEAMS) * INC
+    ranges = np.full(N_BEAMS, np.inf)
+    down = (np.sin(angles) < -0.09) & (np.cos(angles) > 0.09)
+    ranges[down] = 0.1 / -np.sin(angles[down])
+    return ranges
+
+
+def test_map_walls_are_not_blockers(world):
+    from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
+
+    from mdp_planner.core.occupancy import OccupancyGrid
+    from mdp_planner.nodes.conversions import grid_to_msg
+    h = world
+    # A free map whose lower border runs 0.1 m below the corridor (closer than the robot
+    # radius: a PRM may do that, and the simulator walls the border off).
+    grid = OccupancyGrid(np.zeros((28, 80), dtype=np.int8), 0.05, (-0.5, -0.1, 0.0))
+    map_pub = h.node.create_publisher(OccupancyGridMsg, 'map', LATCHED)
+    map_pub.publish(grid_to_msg(grid, 'map', h.stamp()))
+    assert h.spin_until(lambda: h.decision.mapped is not None)
+    h.publish_odom(0.0, 0.0, 0.0)
+    assert h.spin_until(lambda: h.routes and len(h.routes[-1].poses) == len(PLAN))
+    for _ in range(15):
+        h.publish_scan(border_scan())
+        h.spin_until(lambda: False, timeout=0.05)
+    h.spin_until(lambda: False, timeout=0.3)
+    np.testing.assert_allclose(h.decision.beliefs.mean, 0.95)
+    np.testing.assert_allclose(route_points(h), PLAN, atol=1e-9)
+    # A real blocker on the corridor is still seen (its returns off the border count).
+    for _ in range(100):
+        h.publish_scan(np.minimum(border_scan(), blocker_scan()))
+        h.spin_until(lambda: False, timeout=0.05)
+        if h.status and h.status[-1]['following'] == 'roadmap':
+            break
+    assert h.spin_until(lambda: h.status[-1]['following'] == 'roadmap', timeout=5.0)
+    assert h.decision.beliefs.mean[0] < 0.95

@@ -149,6 +149,32 @@ def scan_points(pose, ranges, angle_min: float, angle_increment: float, range_mi
     return np.stack([pose[0] + r * np.cos(angles), pose[1] + r * np.sin(angles)], axis=1)
 
 
+class MappedObstacles:
+    """Tell scan returns on the map's own walls (or outside the map) from new obstacles.
+
+    A return within ``margin_cells`` cells of a blocked cell of ``grid`` (an
+    :class:`~mdp_planner.core.occupancy.OccupancyGrid`, not inflated), or outside the
+    grid, is something the map already has: roadmap edges were built around it, so it
+    is no evidence that an edge is blocked. (A PRM may pass closer than the robot radius
+    to the map's outer border, which the simulator walls off.)
+    """
+
+    def __init__(self, grid, allow_unknown: bool = False, margin_cells: float = 1.5):
+        self.grid = grid
+        self.margin = float(margin_cells)
+        self.near = grid.clearance(allow_unknown) <= margin_cells * grid.resolution
+        self.size = np.array([grid.width, grid.height], dtype=np.float64)
+
+    def __call__(self, points) -> np.ndarray:
+        """(H,) bool: the point is on a mapped wall, on the map's border or outside it."""
+        c = self.grid.world_to_continuous(points)
+        inside = ((c >= self.margin) & (c < self.size - self.margin)).all(axis=1)
+        out = np.ones(len(c), dtype=bool)
+        cells = np.floor(c[inside]).astype(np.int64)
+        out[inside] = self.near[cells[:, 1], cells[:, 0]]
+        return out
+
+
 def point_segment_distance(points, a, b) -> np.ndarray:
     """(H, E) distance [m] from each point (H, 2) to each segment ``a[e] -> b[e]`` (E, 2)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 2)

@@ -40,7 +40,8 @@ from sensor_msgs.msg import LaserScan
 from std_msgs.msg import ColorRGBA, String
 from visualization_msgs.msg import Marker, MarkerArray
 
-from mdp_planner.core.beliefs import EdgeBeliefs, blocked_edges, check_scan, scan_points
+from mdp_planner.core.beliefs import (EdgeBeliefs, MappedObstacles, blocked_edges,
+                                      check_scan, scan_points)
 from mdp_planner.core.mdp import logistic_prior
 from mdp_planner.core.qlearning import QLearning
 from mdp_planner.core.roadmap import Roadmap
@@ -73,7 +74,7 @@ def _parameters():
               'prior)', low=0.01, high=0.999),
         Param('prior_strength', 10.0, 'Weight of the prior in pseudo-observations',
               low=0.1, high=1000.0),
-        Param('belief_half_life', 300.0, 'Time [s] for the evidence on an edge to decay half '
+        Param('belief_half_life', 3600.0, 'Time [s] for the evidence on an edge to decay half '
               'way back to the prior', low=0.1, high=1e7),
         Param('scan_evidence', 1.0, 'Blocked pseudo-observations added per scan that shows '
               'an obstacle across an edge', low=0.0, high=100.0),
@@ -139,6 +140,7 @@ class DecisionNode(Node):
         self.agent = None
         self.agent_goal = None
         self._raw_grid = None
+        self.mapped = None
         self.plan = np.zeros((0, 2))
         self.goal_node = None
         self.pose = None
@@ -297,6 +299,7 @@ class DecisionNode(Node):
             return
         self._raw_grid = raw
         self.grid = raw.inflate(p['robot_radius'], p['allow_unknown'])
+        self.mapped = MappedObstacles(raw, p['allow_unknown'])
 
     def _set_roadmap(self, nodes, edges, p, now):
         self.roadmap = Roadmap.from_graph(nodes, edges)
@@ -376,6 +379,8 @@ class DecisionNode(Node):
     def _observe(self, scan, p, now):
         pose, ranges, angle_min, angle_inc, range_min, range_max = scan
         points = scan_points(pose, ranges, angle_min, angle_inc, range_min, range_max)
+        if self.mapped is not None:
+            points = points[~self.mapped(points)]      # walls of the map are not news
         edges, _ = blocked_edges(points, self.roadmap.nodes, self.roadmap.edges,
                                  p['scan_block_distance'], p['scan_min_hits'],
                                  center=pose[:2], radius=range_max)
