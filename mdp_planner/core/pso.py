@@ -5,7 +5,8 @@ form (``w = 0.7298``, ``c1 = c2 = 1.49618``): per particle i and dimension d,
 
     v <- w v + c1 r1 (p_best - x) + c2 r2 (g_best - x),   x <- clip(x + v, low, high)
 
-with r1, r2 ~ U(0, 1) drawn per particle and dimension. The objective is called once per
+with r1, r2 ~ U(0, 1) drawn per particle and dimension; velocities start uniform in
++-(high - low) / 2. The objective is called once per
 iteration on the whole (P, D) swarm, so ``iters`` iterations cost ``iters * P``
 evaluations (the same count as pyswarms' ``GlobalBestPSO.optimize(f, iters)``).
 """
@@ -17,12 +18,11 @@ import numpy as np
 W = 0.7298        # inertia weight (Clerc-Kennedy constriction chi)
 C1 = 1.49618      # cognitive coefficient (chi * 2.05)
 C2 = 1.49618      # social coefficient (chi * 2.05)
-V_MAX = 0.5       # velocity limit per dimension as a fraction of the bound width
 
 
 def minimize(f, bounds, n_particles: int = 30, iters: int = 100, seed: int = 0,
              w: float = W, c1: float = C1, c2: float = C2, x0=None,
-             v_max: float = V_MAX):
+             v_max=None):
     """Minimise ``f`` over the box ``bounds`` with a global-best particle swarm.
 
     Parameters
@@ -39,8 +39,9 @@ def minimize(f, bounds, n_particles: int = 30, iters: int = 100, seed: int = 0,
         Inertia, cognitive and social weights.
     x0 : (D,) array, optional
         A known position placed as particle 0 (the result is then never worse than it).
-    v_max : float
-        Velocity clamp per dimension, fraction of ``high - low``.
+    v_max : float or None
+        Velocity clamp per dimension as a fraction of ``high - low``; None (default)
+        relies on the constriction weights alone, as Clerc & Kennedy show suffices.
 
     Returns
     -------
@@ -62,34 +63,46 @@ def minimize(f, bounds, n_particles: int = 30, iters: int = 100, seed: int = 0,
     rng = np.random.default_rng(seed)
     dim = len(low)
     width = high - low
-    vlim = v_max * width
     x = low + rng.random((n_particles, dim)) * width
     if x0 is not None:
         x[0] = np.clip(x0, low, high)
-    v = (rng.random((n_particles, dim)) * 2.0 - 1.0) * vlim
+    v = (rng.random((n_particles, dim)) - 0.5) * width
+    vlim = None if v_max is None else v_max * width
     p_best = x.copy()
     p_cost = np.full(n_particles, np.inf)
     g_best = x[0].copy()
     g_cost = np.inf
     history = np.empty(iters)
+    pull = np.empty_like(x)
+    block = max(1, min(iters, (1 << 20) // (2 * n_particles * dim)))  # ~16 MB of draws
     for it in range(iters):
         cost = np.asarray(f(x), dtype=np.float64).reshape(n_particles)
         better = cost < p_cost
-        p_best[better] = x[better]
-        p_cost[better] = cost[better]
-        j = int(np.argmin(p_cost))
+        np.copyto(p_best, x, where=better[:, None])
+        np.minimum(p_cost, cost, out=p_cost)
+        j = p_cost.argmin()
         if p_cost[j] < g_cost:
             g_cost = float(p_cost[j])
             g_best = p_best[j].copy()
         history[it] = g_cost
         if it == iters - 1:
             break
-        r1 = rng.random((n_particles, dim))
-        r2 = rng.random((n_particles, dim))
-        v = w * v + c1 * r1 * (p_best - x) + c2 * r2 * (g_best - x)
-        np.clip(v, -vlim, vlim, out=v)
-        x = x + v
-        out = (x < low) | (x > high)
-        np.clip(x, low, high, out=x)
-        v[out] = 0.0  # absorbing walls: a particle that hit the box stops along that axis
+        if it % block == 0:
+            # r1, r2 ~ U(0, 1) for the next iterations in one draw, pre-scaled by c1, c2.
+            draws = rng.random((block, 2, n_particles, dim))
+            draws[:, 0] *= c1
+            draws[:, 1] *= c2
+        r = draws[it % block]
+        v *= w
+        np.subtract(p_best, x, out=pull)
+        pull *= r[0]
+        v += pull
+        np.subtract(g_best, x, out=pull)
+        pull *= r[1]
+        v += pull
+        if vlim is not None:
+            np.minimum(np.maximum(v, -vlim, out=v), vlim, out=v)
+        x += v
+        # A particle leaving the box stops on its wall ("nearest" boundary handling).
+        np.minimum(np.maximum(x, low, out=x), high, out=x)
     return g_best, g_cost, history
