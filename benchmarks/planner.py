@@ -72,6 +72,7 @@ def timed(fn, items):
 
 # ---------------------------------------------------------------------- 1. search
 def part_search(cfg):
+    """Single-pair Dijkstra and A* against networkx, csgraph and a heap loop."""
     import networkx as nx
     from scipy.sparse import csgraph
     rows = []
@@ -202,6 +203,7 @@ def ompl_query_ms(grid, n, pairs):
 
 # ---------------------------------------------------------------------- 2. ROS latency
 def part_ros(cfg):
+    """Goal-to-plan latency through ROS on depot and warehouse."""
     import rclpy
     rclpy.init()
     try:
@@ -212,6 +214,7 @@ def part_ros(cfg):
 
 
 def ros_latency(name, n_nodes, n_goals):
+    """Run planner_node on map ``name`` and time ``n_goals`` goal -> plan round trips."""
     import rclpy
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
@@ -298,6 +301,7 @@ def ros_latency(name, n_nodes, n_goals):
 
 # ---------------------------------------------------------------------- 3. PSO
 def part_pso(cfg):
+    """Our PSO against pyswarms GlobalBestPSO at equal evaluations."""
     import logging
 
     import pyswarms
@@ -342,6 +346,7 @@ def part_pso(cfg):
 
 # ---------------------------------------------------------------------- 4. smoothing
 def part_smoothing(cfg):
+    """Plan length over the 8-connected grid optimum for each smoothing method."""
     name = 'depot'
     grid = OccupancyGrid.from_yaml(str(MAPS / f'{name}.yaml'))
     planner = GlobalPlanner()
@@ -386,6 +391,7 @@ def part_smoothing(cfg):
 
 # ---------------------------------------------------------------------- output
 def print_tables(res):
+    """Print every part's table."""
     if 'search' in res:
         print('Single-pair search on kNN roadmaps (k = 10, open square), mean ms per query,'
               ' same graph and queries for all')
@@ -444,8 +450,9 @@ def main():
     """Run the benchmark parts (all by default) and write the JSON results."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--quick', action='store_true', help='small configuration (1-2 minutes)')
-    p.add_argument('--parts', nargs='+', default=['search', 'full_query', 'ros', 'pso',
-                                                   'smoothing'])
+    parts = {'search': part_search, 'full_query': part_full_query, 'ros': part_ros,
+             'pso': part_pso, 'smoothing': part_smoothing}
+    p.add_argument('--parts', nargs='+', default=list(parts), choices=list(parts))
     args = p.parse_args()
     if args.quick:
         cfg = dict(sizes=(1000, 10000, 100000), queries=60, scipy_queries=20,
@@ -460,8 +467,6 @@ def main():
     res = {'quick': args.quick, 'config': {k: (v if not isinstance(v, dict) else
                                                {str(a): b for a, b in v.items()})
                                            for k, v in cfg.items()}}
-    parts = {'search': part_search, 'full_query': part_full_query, 'ros': part_ros,
-             'pso': part_pso, 'smoothing': part_smoothing}
     for name in args.parts:
         res[name] = parts[name](cfg)
     print_tables(res)
