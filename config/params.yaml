@@ -11,7 +11,22 @@ map_node:
     keepout_filename: ""
 
 planner_node:
-  ros__parameters: {}
+  ros__parameters:
+    algorithm: dijkstra      # dijkstra, astar (Euclidean heuristic) or bfs (fewest edges)
+    graph: roadmap           # roadmap (PRM from map_node) or grid (8-connected, no corner cutting)
+    smoothing: shortcut      # none, shortcut (greedy) or pso (shortcut, then PSO on the waypoints)
+    allow_unknown: false     # unknown cells block plans (warehouse shelves are unknown)
+    goal_tolerance: 0.25     # [m] a start/goal in an obstacle snaps to free space this close
+    connect_k: 10            # roadmap nodes the start and the goal each join
+    keepout_weight: 1.0      # graded keepout cell: each metre costs 1 + weight * value / 100
+    pso_particles: 24
+    pso_iterations: 60
+    pso_radius: 0.5          # [m] how far PSO may move a waypoint
+    pso_inertia: 0.7298      # Clerc-Kennedy constriction weights
+    pso_c1: 1.49618
+    pso_c2: 1.49618
+    seed: 0
+    start: [-2.0, -0.5, 0.0] # [m, m, rad] start until odom or initialpose arrives
 
 decision_node:
   ros__parameters:
