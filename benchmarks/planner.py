@@ -314,9 +314,9 @@ def part_pso(cfg):
         return np.sum(x * x, axis=1)
 
     rows = []
-    for name, f, dim, particles, iters, half in (
-            ('x^2+y^2+1', seed_f, 2, 30, 100, 10.0),
-            ('sphere 30-D', sphere, 30, 50, cfg['sphere_iters'], 5.0)):
+    for name, f, dim, particles, iters, half, best in (
+            ('x^2+y^2+1', seed_f, 2, 30, 100, 10.0, 1.0),
+            ('sphere 30-D', sphere, 30, 50, cfg['sphere_iters'], 5.0, 0.0)):
         lo, hi = -half * np.ones(dim), half * np.ones(dim)
         ours_t, ours_f, ps_t, ps_f = [], [], [], []
         for seed in tqdm(range(cfg['pso_repeats']), desc=f'pso {name}', file=sys.stderr,
@@ -333,7 +333,7 @@ def part_pso(cfg):
             fx, _ = opt.optimize(f, iters=iters, verbose=False)
             ps_t.append(time.perf_counter() - t0)
             ps_f.append(fx)
-        rows.append(dict(problem=name, dim=dim, particles=particles, iters=iters,
+        rows.append(dict(problem=name, dim=dim, particles=particles, iters=iters, optimum=best,
                          evaluations=particles * iters, repeats=cfg['pso_repeats'],
                          ours_ms=float(np.median(ours_t) * 1e3),
                          pyswarms_ms=float(np.median(ps_t) * 1e3),
@@ -429,11 +429,12 @@ def print_tables(res):
         print('PSO vs pyswarms GlobalBestPSO, equal evaluations and weights '
               '(w 0.7298, c1 = c2 = 1.49618); median ms over seeds')
         print(f"{'problem':<13}{'evals':>7}{'ours ms':>9}{'pyswarms ms':>13}{'speed-up':>10}"
-              f"{'ours f (median)':>17}{'pyswarms f':>13}")
+              f"{'ours f - f*':>13}{'pyswarms f - f*':>17}  (median over seeds)")
         for r in res['pso']:
             print(f"{r['problem']:<13}{r['evaluations']:>7}{r['ours_ms']:>9.2f}"
                   f"{r['pyswarms_ms']:>13.2f}{r['pyswarms_ms'] / r['ours_ms']:>9.1f}x"
-                  f"{r['ours_cost_median']:>17.3g}{r['pyswarms_cost_median']:>13.3g}")
+                  f"{r['ours_cost_median'] - r['optimum']:>13.2e}"
+                  f"{r['pyswarms_cost_median'] - r['optimum']:>17.2e}")
         print()
     if 'smoothing' in res:
         s = res['smoothing']

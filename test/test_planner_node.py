@@ -4,13 +4,14 @@ import math
 
 import numpy as np
 import pytest
+import yaml
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry, Path
 from rclpy.parameter import Parameter
 from visualization_msgs.msg import MarkerArray
 
-from conftest import MAPS, REAL_MAPS, spin_until, wait_for_subscribers
+from conftest import MAPS, PARAMS, REAL_MAPS, spin_until, wait_for_subscribers
 from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.core.roadmap import build_prm
 from mdp_planner.nodes.conversions import (grid_to_msg, msg_to_points, quaternion_to_yaw,
@@ -348,3 +349,12 @@ def test_keepout_mask_topic(ros, executor):
     cells = OccupancyGrid(mask, 0.05).world_to_cell(pts)
     assert (mask[cells[:, 1], cells[:, 0]] == 0).all()
     assert pts[:, 1].max() > 1.45
+
+
+def test_parameter_file_section_loads(ros, executor):
+    node = PlannerNode(cli_args=['--ros-args', '--params-file', str(PARAMS)])
+    executor.add_node(node)
+    want = yaml.safe_load(PARAMS.read_text())['planner_node']['ros__parameters']
+    for name, value in want.items():
+        assert node.params[name] == pytest.approx(value), name
+    assert node.params['robot_radius'] == 0.2 and node.params['frame_id'] == 'map'

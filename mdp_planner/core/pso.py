@@ -74,7 +74,7 @@ def minimize(f, bounds, n_particles: int = 30, iters: int = 100, seed: int = 0,
     g_cost = np.inf
     history = np.empty(iters)
     pull = np.empty_like(x)
-    block = max(1, min(iters, (1 << 20) // (2 * n_particles * dim)))  # ~16 MB of draws
+    block = max(1, min(iters, (1 << 14) // (2 * n_particles * dim)))  # 128 kB of draws
     for it in range(iters):
         cost = np.asarray(f(x), dtype=np.float64).reshape(n_particles)
         better = cost < p_cost
