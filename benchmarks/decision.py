@@ -1,0 +1,571 @@
+"""Decision-layer benchmark: value iteration at scale, Taxi-v4 Q-learning, route decisions.
+
+Three parts, each a table, all written to ``benchmarks/results/decision.json``
+(``decision_quick.json`` with ``--quick``):
+
+1. Value iteration on random sparse MDPs (A = 4, 5 successors per (s, a) drawn with
+   replacement, rewards U[0, 1], gamma = 0.95, tolerance 1e-6 on the value) for S = 1k, 10k,
+   100k, 1M: ours (stacked CSR, MacQueen-Porteus bounds stop) against the plain per-action
+   scipy CSR Bellman loop (stopped by the textbook rule that guarantees the same 1e-6) and
+   pymdptoolbox's ValueIteration. Each size runs in a child process, so its peak RSS is its
+   own; V* comes from exact policy iteration (BiCGSTAB solves to 1e-12) started from our
+   policy. pymdptoolbox runs in a child with a 6 GB address-space limit and a time limit.
+2. Taxi-v4: episodes until the greedy policy's mean return over 1,000 seeded evaluation
+   episodes equals the optimal policy's (value iteration on ``env.unwrapped.P``) on the
+   same seeds. Taxi is deterministic, so the evaluation replays the model table; the final
+   policy is checked once more in the real env.
+3. Decision quality on a graph-level simulator of a two-corridor world (no physics): the
+   short corridor (20 m) has a door, seen from 12 m in, that is shut with probability q
+   in each trial; the long corridor is 21 m. Mean time to goal of Dijkstra that replans
+   when it meets the shut door, of the decision_node's rule (Beta beliefs carried across
+   back-to-back trials, route MDP, hysteresis; the very same core code), and of an oracle
+   that knows the door in advance.
+
+Run: ``.venv/bin/python benchmarks/decision.py [--quick] [--part vi|taxi|routes]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+from scipy import sparse
+from tqdm import tqdm
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / 'benchmarks' / 'results'
+sys.path.insert(0, str(ROOT))
+
+from mdp_planner.core.mdp import MDP, policy_iteration, value_iteration  # noqa: E402
+
+GAMMA, TOL, ACTIONS, SUCCESSORS = 0.95, 1e-6, 4, 5
+PYMDP_MEMORY = 6 * 2**30        # [B] address-space limit of the pymdptoolbox child
+PYMDP_TIMEOUT = 300             # [s]
+
+
+# ---------------------------------------------------------------------- part 1: VI
+def random_mdp_arrays(S, seed=0):
+    """``(P list of A CSR, R (S, A))`` of the benchmark's random sparse MDP."""
+    rng = np.random.default_rng(seed)
+    P = []
+    indptr = np.arange(0, S * SUCCESSORS + 1, SUCCESSORS, dtype=np.int64)
+    for _ in range(ACTIONS):
+        idx = rng.integers(0, S, S * SUCCESSORS).astype(np.int32)
+        w = rng.random((S, SUCCESSORS))
+        w /= w.sum(axis=1, keepdims=True)
+        P.append(sparse.csr_matrix((w.ravel(), idx, indptr), shape=(S, S)))
+    return P, rng.random((S, ACTIONS))
+
+
+def plain_value_iteration(P, R, gamma, tol, max_iter=100_000):
+    """The straightforward baseline: one CSR mat-vec per action per sweep.
+
+    Stops on ``max |V' - V| <= tol (1 - gamma) / gamma``, which guarantees
+    ``max |V' - V*| <= tol`` (the same accuracy ours guarantees).
+    """
+    V = np.zeros(R.shape[0])
+    threshold = tol * (1.0 - gamma) / gamma
+    for it in range(1, max_iter + 1):
+        Q = np.column_stack([R[:, a] + gamma * (P[a] @ V) for a in range(len(P))])
+        V_new = Q.max(axis=1)
+        if np.abs(V_new - V).max() <= threshold:
+            return V_new, Q.argmax(axis=1), it
+        V = V_new
+    return V, Q.argmax(axis=1), max_iter
+
+
+def _peak_rss():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024   # [B] (Linux: KiB)
+
+
+def vi_worker(S, mode):
+    """One size in a fresh process; prints a JSON line."""
+    P, R = random_mdp_arrays(S)
+    out = {'S': S, 'nnz': int(sum(p.nnz for p in P))}
+    if mode == 'ours-memory':
+        base = _peak_rss()
+        t0 = time.perf_counter()
+        mdp = MDP(P, R, GAMMA)
+        sol = value_iteration(mdp, tol=TOL)
+        out.update(time=time.perf_counter() - t0, iterations=sol.iterations,
+                   rss_peak=_peak_rss(), rss_before_solve=base)
+        print(json.dumps(out))
+        return
+    # Ours: construction (validation, stacking) + solve, timed without tracemalloc.
+    t0 = time.perf_counter()
+    mdp = MDP(P, R, GAMMA)
+    mdp.stacked()
+    t_build = time.perf_counter() - t0
+    sol = value_iteration(mdp, tol=TOL)
+    out['ours'] = dict(build=t_build, solve=sol.time, time=t_build + sol.time,
+                       iterations=sol.iterations, bound=sol.bound)
+    # Same code with the textbook residual stop: what the bounds alone buy.
+    res = value_iteration(mdp, tol=TOL, stopping='residual')
+    out['ours_residual_stop'] = dict(time=res.time, iterations=res.iterations)
+    t0 = time.perf_counter()
+    V_plain, pol_plain, it_plain = plain_value_iteration(P, R, GAMMA, TOL)
+    out['plain'] = dict(time=time.perf_counter() - t0, iterations=it_plain)
+    # Exact V*: policy iteration from our policy (usually already optimal: one solve).
+    t0 = time.perf_counter()
+    exact = policy_iteration(mdp, policy0=sol.policy, method='iterative')
+    out['exact'] = dict(time=time.perf_counter() - t0, iterations=exact.iterations,
+                        converged=exact.converged)
+    V_star = exact.V
+    out['ours']['max_err'] = float(np.abs(sol.V - V_star).max())
+    out['ours']['policy_optimal'] = bool(np.array_equal(sol.policy, exact.policy))
+    out['ours_residual_stop']['max_err'] = float(np.abs(res.V - V_star).max())
+    out['plain']['max_err'] = float(np.abs(V_plain - V_star).max())
+    out['plain']['policy_optimal'] = bool(np.array_equal(pol_plain, exact.policy))
+    # Peak memory of our construction + solve, by tracemalloc (numpy buffers).
+    del mdp, res
+    tracemalloc.start()
+    mdp = MDP(P, R, GAMMA)
+    value_iteration(mdp, tol=TOL)
+    out['ours']['tracemalloc_peak'] = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    np.save(_vstar_path(S), V_star)
+    np.save(_policy_path(S), exact.policy)
+    print(json.dumps(out))
+
+
+def _vstar_path(S):
+    return Path(os.environ.get('TMPDIR', '/tmp')) / f'decision_bench_vstar_{S}.npy'
+
+
+def _policy_path(S):
+    return Path(os.environ.get('TMPDIR', '/tmp')) / f'decision_bench_policy_{S}.npy'
+
+
+def pymdp_worker(S):
+    """Run pymdptoolbox's ValueIteration on the same MDP; prints a JSON line."""
+    import warnings
+
+    import mdptoolbox.mdp as mdptoolbox
+    warnings.simplefilter('ignore')
+    P, R = random_mdp_arrays(S)
+    transitions = np.empty(len(P), dtype=object)
+    for a, p in enumerate(P):
+        transitions[a] = p
+    t0 = time.perf_counter()
+    vi = mdptoolbox.ValueIteration(transitions, R, GAMMA, epsilon=TOL, max_iter=100_000)
+    t_build = time.perf_counter() - t0
+    vi.run()
+    t_total = time.perf_counter() - t0
+    V = np.array(vi.V)
+    V_star = np.load(_vstar_path(S))
+    policy_star = np.load(_policy_path(S))
+    print(json.dumps({'S': S, 'build': t_build, 'time': t_total, 'iterations': int(vi.iter),
+                      'max_err': float(np.abs(V - V_star).max()),
+                      'policy_optimal': bool(np.array_equal(np.array(vi.policy),
+                                                            policy_star))}))
+
+
+def _child(args, limit_bytes=None, timeout=None):
+    def limit():
+        if limit_bytes:
+            resource.setrlimit(resource.RLIMIT_AS, (limit_bytes, limit_bytes))
+    try:
+        proc = subprocess.run([sys.executable, __file__, *args], capture_output=True,
+                              text=True, timeout=timeout, preexec_fn=limit)
+    except subprocess.TimeoutExpired:
+        return None, f'over the {timeout} s time limit'
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith('{')]
+    if proc.returncode != 0 or not lines:
+        tail = (proc.stderr.strip().splitlines() or ['no output'])[-1]
+        return None, tail[:160]
+    return json.loads(lines[-1]), None
+
+
+def part_vi(sizes, pymdp_sizes):
+    """Part 1: every size in its own child process; pymdptoolbox where asked."""
+    rows = []
+    for S in tqdm(sizes, desc='value iteration', unit='size'):
+        row, err = _child(['--vi-worker', str(S)])
+        if row is None:
+            rows.append({'S': S, 'error': err})
+            continue
+        mem, err = _child(['--vi-worker', str(S), '--mode', 'ours-memory'])
+        row['ours']['rss_peak'] = mem['rss_peak'] if mem else None
+        row['ours']['rss_before_solve'] = mem['rss_before_solve'] if mem else None
+        if S in pymdp_sizes:
+            pm, err = _child(['--pymdp-worker', str(S)], PYMDP_MEMORY, PYMDP_TIMEOUT)
+            if pm is None and 'MemoryError' in (err or ''):
+                err = (f'out of memory under a {PYMDP_MEMORY >> 30} GB limit: its check '
+                       f'"(P[a] >= 0).all()" builds an S x S matrix, {S * S:.0e} entries')
+            row['pymdptoolbox'] = pm if pm else {'skipped': err}
+        else:
+            row['pymdptoolbox'] = {'skipped': 'not run at this size with --quick'}
+        for f in (_vstar_path(S), _policy_path(S)):
+            f.unlink(missing_ok=True)
+        rows.append(row)
+    return rows
+
+
+def print_vi(rows):
+    """Print part 1's table."""
+    print('\nValue iteration, random sparse MDPs (A=4, 5 successors, gamma 0.95, tol 1e-6)')
+    head = (f'{"S":>8} | {"ours s":>7} {"it":>4} {"max|V-V*|":>9} {"peak MB":>8} '
+            f'{"RSS MB":>7} {"res-stop s":>10} | {"plain s":>7} {"it":>4} {"max|V-V*|":>9} '
+            f'{"x":>5} | {"pymdptoolbox":<40}')
+    print(head)
+    print('-' * len(head))
+    for r in rows:
+        if 'error' in r:
+            print(f'{r["S"]:>8} | failed: {r["error"]}')
+            continue
+        o, p, m = r['ours'], r['plain'], r['pymdptoolbox']
+        rss = o.get('rss_peak')
+        rss = rss / 2**20 if rss else float('nan')
+        if 'skipped' in m:
+            pm = ('not run (--quick)' if m['skipped'].startswith('not run')
+                  else 'cannot run: ' + m['skipped'][:28])
+        else:
+            pm = (f'{m["time"]:.2f} s (build {m["build"]:.2f}) {m["iterations"]} it '
+                  f'err {m["max_err"]:.2g} pol {"=" if m["policy_optimal"] else "!="}')
+        print(f'{r["S"]:>8} | {o["time"]:7.3f} {o["iterations"]:4d} {o["max_err"]:9.1e} '
+              f'{o["tracemalloc_peak"] / 2**20:8.0f} {rss:7.0f} '
+              f'{r["ours_residual_stop"]["time"]:10.3f} | {p["time"]:7.3f} '
+              f'{p["iterations"]:4d} {p["max_err"]:9.1e} {p["time"] / o["time"]:5.1f} | {pm}')
+    for r in rows:
+        if not r.get('pymdptoolbox', {}).get('skipped', 'not run').startswith('not run'):
+            print(f'pymdptoolbox at {r["S"]}: {r["pymdptoolbox"]["skipped"]}')
+    print('ours s: construction + stacking + solve; peak MB: tracemalloc peak of that; '
+          'RSS MB: peak RSS of a process that generates the MDP and solves it with ours; '
+          'res-stop s: ours with the textbook residual stop (same sweeps as the plain '
+          'loop); x: plain loop time / ours.')
+
+
+# ---------------------------------------------------------------------- part 2: Taxi
+TAXI_CONFIGS = {
+    'dyna50+optimistic': dict(learning_rate=1.0, exploration_initial_eps=0.0,
+                              exploration_final_eps=0.0, q_init=20.0, planning_steps=50),
+    'optimistic only': dict(learning_rate=1.0, exploration_initial_eps=0.0,
+                            exploration_final_eps=0.0, q_init=20.0, planning_steps=0),
+    'plain eps=0.1 a=0.1': dict(learning_rate=0.1, exploration_initial_eps=0.1,
+                                exploration_final_eps=0.1, q_init=0.0, planning_steps=0),
+}
+
+
+class TaxiJudge:
+    """Mean greedy return on 1,000 seeded episodes, by replaying Taxi's model table."""
+
+    def __init__(self, env, seeds):
+        from mdp_planner.core.qlearning import tabular_model, toy_text_mdp
+        nxt, _, rew, term = tabular_model(env)
+        self.nxt, self.rew, self.term = nxt[..., 0], rew[..., 0], term[..., 0]
+        self.starts = np.array([env.reset(seed=int(s))[0] for s in seeds])
+        mdp, n = toy_text_mdp(env, gamma=0.99)
+        self.optimal_policy = value_iteration(mdp, tol=1e-9).policy[:n]
+        self.optimal = self.mean_return(self.optimal_policy)
+
+    def mean_return(self, policy, max_steps=200):
+        s = self.starts.copy()
+        total = np.zeros(len(s))
+        alive = np.ones(len(s), dtype=bool)
+        for _ in range(max_steps):
+            a = policy[s]
+            total += np.where(alive, self.rew[s, a], 0.0)
+            alive &= ~self.term[s, a]
+            s = self.nxt[s, a]
+            if not alive.any():
+                break
+        return float(total.mean())
+
+
+def part_taxi(seeds, max_episodes):
+    """Part 2: episodes to the optimal greedy policy per configuration and seed."""
+    import gymnasium as gym
+
+    from mdp_planner.core.qlearning import QLearning
+    env = gym.make('Taxi-v4')
+    judge = TaxiJudge(env, range(10_000, 11_000))
+    rows = []
+    for name, kw in TAXI_CONFIGS.items():
+        limit = max_episodes[name]
+        every = 1 if limit <= 1000 else 10
+        for seed in tqdm(seeds, desc=f'taxi {name}', unit='seed'):
+            agent = QLearning(gym.make('Taxi-v4'), gamma=0.99, seed=seed, **kw)
+            state = {'hit': None, 'eval_time': 0.0, 'seen': 0, 'steps': None}
+
+            def callback(locals_, globals_, agent=agent, state=state, limit=limit,
+                         every=every):
+                n = agent.num_episodes
+                if n == state['seen']:
+                    return True
+                state['seen'] = n
+                if n % every == 0:
+                    t0 = time.perf_counter()
+                    ok = judge.mean_return(agent.greedy_policy()) >= judge.optimal - 1e-9
+                    state['eval_time'] += time.perf_counter() - t0
+                    if ok:
+                        state['hit'], state['steps'] = n, agent.num_timesteps
+                        return False
+                return n < limit
+
+            t0 = time.perf_counter()
+            agent.learn(10**8, callback=callback)
+            train = time.perf_counter() - t0 - state['eval_time']
+            verified = None
+            if state['hit'] is not None:
+                verified = _real_env_check(gym.make('Taxi-v4'), agent, judge)
+            rows.append({'config': name, 'seed': seed, 'episodes': state['hit'],
+                         'steps': state['steps'], 'train_time': train,
+                         'eval_every': every, 'limit': limit, 'real_env_equal': verified})
+    return {'optimal_mean_return': judge.optimal, 'runs': rows}
+
+
+def _real_env_check(env, agent, judge):
+    """The same 1,000 seeds played in the gymnasium env itself: returns equal the optimum's."""
+    def play(act):
+        out = []
+        for seed in range(10_000, 11_000):
+            obs, _ = env.reset(seed=seed)
+            total, done = 0.0, False
+            while not done:
+                obs, r, terminated, truncated, _ = env.step(act(obs))
+                total += r
+                done = terminated or truncated
+            out.append(total)
+        return np.mean(out)
+    return bool(play(lambda s: agent.predict(s)[0]) == play(lambda s: int(
+        judge.optimal_policy[s])))
+
+
+def print_taxi(result):
+    """Print part 2's table."""
+    print(f'\nTaxi-v4: episodes until the greedy policy is optimal on 1,000 seeded episodes '
+          f'(optimal mean return {result["optimal_mean_return"]:.3f})')
+    head = f'{"config":<22} {"episodes per seed":<44} {"median":>7} {"max":>6} {"train s":>8}'
+    print(head)
+    print('-' * len(head))
+    runs = result['runs']
+    for name in dict.fromkeys(r['config'] for r in runs):
+        rs = [r for r in runs if r['config'] == name]
+        eps = [r['episodes'] for r in rs]
+        shown = ' '.join(str(e) if e is not None else f'>{r["limit"]}'
+                         for e, r in zip(eps, rs))
+        done = [e for e in eps if e is not None]
+        med = f'{np.median(done):.0f}' if len(done) == len(eps) else 'n/a'
+        mx = f'{max(done)}' if len(done) == len(eps) else 'n/a'
+        t = max(r['train_time'] for r in rs)
+        print(f'{name:<22} {shown:<44} {med:>7} {mx:>6} {t:8.2f}')
+    print('train s: the slowest seed, training only (the evaluations are not counted); '
+          'plain and optimistic-only runs are evaluated every 10 episodes.')
+
+
+# ---------------------------------------------------------------------- part 3: routes
+SPEED = 0.22             # [m/s]
+SCAN_PERIOD = 0.1        # [s] sim_node scans at 10 Hz
+BLOCKED_COST = 100.0     # [s] ~ 12 m in, 12 m back and the 1 m longer corridor at 0.22 m/s
+NODE_DEFAULTS = dict(prior=0.95, strength=10.0, max_evidence=50.0, scan_evidence=1.0,
+                     traverse_evidence=1.0, margin=0.1, half_life=3600.0)
+
+
+def corridor_world():
+    """Start S=0, door viewpoint A=1, B=2, goal G=3 on the short corridor; C=4 on the long."""
+    from mdp_planner.core.roadmap import Roadmap
+    h = float(np.sqrt(10.5 ** 2 - 10.0 ** 2))
+    nodes = np.array([[0.0, 0.0], [12.0, 0.0], [14.0, 0.0], [20.0, 0.0], [10.0, h]])
+    rm = Roadmap.from_graph(nodes, [(0, 1), (1, 2), (2, 3), (0, 4), (4, 3)])
+    door = int(np.flatnonzero((rm.edges == [1, 2]).all(axis=1))[0])
+    return rm, door
+
+
+class CorridorSim:
+    """Graph-level world: drive edges at SPEED; the door edge is shut or open per trial."""
+
+    def __init__(self):
+        from mdp_planner.core.route_mdp import RouteMDP
+        self.rm, self.door = corridor_world()
+        self.start, self.goal = 0, 3
+        self.edge_time = self.rm.lengths / SPEED
+        self.open_plan = RouteMDP(self.rm, self.goal, nominal_speed=SPEED)
+
+    def edge(self, u, v):
+        a, b = min(u, v), max(u, v)
+        return int(np.flatnonzero((self.rm.edges == [a, b]).all(axis=1))[0])
+
+    def dijkstra(self, shut):
+        """Replanning Dijkstra: believes every edge open until it sees the door shut."""
+        from mdp_planner.core.route_mdp import RouteMDP
+        known = np.ones(self.rm.n_edges)
+        c, t = self.start, 0.0
+        while c != self.goal:
+            nxt = RouteMDP(self.rm, self.goal, success=known,
+                           nominal_speed=SPEED).shortest_route(c)[1]
+            e = self.edge(c, nxt)
+            if shut and e == self.door:
+                known[e] = 0.0            # one scan shows it: replan at once
+                t += SCAN_PERIOD
+                continue
+            t += self.edge_time[e]
+            c = nxt
+        return t
+
+    def oracle(self, shut):
+        from mdp_planner.core.route_mdp import RouteMDP
+        known = np.ones(self.rm.n_edges)
+        known[self.door] = 0.0 if shut else 1.0
+        mdp = RouteMDP(self.rm, self.goal, success=known, nominal_speed=SPEED)
+        return self.open_plan.route_time(mdp.shortest_route(self.start))
+
+
+class BeliefAgent:
+    """decision_node's rule on the graph: Beta beliefs, route MDP (VI), RouteChooser."""
+
+    def __init__(self, sim, half_life, blocked_cost=BLOCKED_COST, **kw):
+        from mdp_planner.core.beliefs import EdgeBeliefs
+        from mdp_planner.core.route_mdp import RouteChooser
+        cfg = dict(NODE_DEFAULTS, half_life=half_life, **kw)
+        self.sim, self.cfg, self.blocked_cost = sim, cfg, blocked_cost
+        self.beliefs = EdgeBeliefs(cfg['prior'], n_edges=sim.rm.n_edges,
+                                   strength=cfg['strength'], half_life=half_life,
+                                   max_evidence=cfg['max_evidence'])
+        self.chooser = RouteChooser(cfg['margin'])
+        self.V = None
+        self.solves = 0
+
+    def trial(self, shut, clock):
+        from mdp_planner.core.route_mdp import RouteMDP
+        sim, b, cfg = self.sim, self.beliefs, self.cfg
+        plan_nodes = set(sim.open_plan.shortest_route(sim.start).tolist())
+        c, t, tried, waited = sim.start, 0.0, False, 0.0
+        self.chooser.reset()
+        while c != sim.goal:
+            now = clock + t
+            b.relax(now)
+            mdp = RouteMDP(sim.rm, sim.goal, success=b.mean, nominal_speed=SPEED,
+                           failure_cost=self.blocked_cost)
+            mdp.solve(V0=self.V)
+            self.V, self.solves = mdp.V, self.solves + 1
+            route = self.chooser.update(mdp, c, doubted=bool(b.below_prior().any()),
+                                        near_plan=c in plan_nodes)
+            e = sim.edge(c, route[1])
+            tried |= e == sim.door
+            if shut and e == sim.door:
+                # In front of the shut door the controller holds; each scan is evidence.
+                b.observe_blocked([e], cfg['scan_evidence'], now)
+                t += SCAN_PERIOD
+                waited += SCAN_PERIOD
+                if waited > 3600.0:
+                    raise RuntimeError('the agent waits at the door for ever')
+                continue
+            t += sim.edge_time[e]
+            c = int(route[1])
+            b.observe_open([e], cfg['traverse_evidence'], clock + t)
+        return t, tried, waited
+
+
+def run_routes(q, trials, half_life, seed=0):
+    """One shut-probability ``q``: the three strategies on the same seeded trials."""
+    sim = CorridorSim()
+    rng = np.random.default_rng(seed)
+    shut = rng.random(trials) < q
+    agent = BeliefAgent(sim, half_life)
+    clock, times, tried, waits, door_belief = 0.0, [], [], [], []
+    for s in shut:
+        agent.beliefs.relax(clock)
+        door_belief.append(float(agent.beliefs.mean[sim.door]))
+        t, tr, w = agent.trial(bool(s), clock)
+        clock += t                      # trials back to back
+        times.append(t)
+        tried.append(tr)
+        waits.append(w)
+    d = np.array([sim.dijkstra(bool(s)) for s in shut])
+    o = np.array([sim.oracle(bool(s)) for s in shut])
+    m = np.array(times)
+    return {'q': q, 'half_life': half_life, 'trials': trials, 'shut_fraction': float(shut.mean()),
+            'dijkstra': float(d.mean()), 'mdp': float(m.mean()), 'oracle': float(o.mean()),
+            'mdp_over_oracle': float(m.mean() / o.mean()),
+            'mdp_faster_than_dijkstra': float(1.0 - m.mean() / d.mean()),
+            'tried_short': float(np.mean(tried)), 'mean_wait_at_door': float(np.mean(waits)),
+            'mean_door_belief': float(np.mean(door_belief)),
+            'final_door_belief': float(agent.beliefs.mean[sim.door]),
+            'sim_hours': clock / 3600.0}
+
+
+def part_routes(qs, trials, half_lives):
+    """Part 3: every (half-life, q) pair."""
+    rows = []
+    jobs = [(q, h) for h in half_lives for q in qs]
+    for q, h in tqdm(jobs, desc='corridor world', unit='run'):
+        rows.append(run_routes(q, trials, h))
+    return rows
+
+
+def print_routes(rows):
+    """Print part 3's table."""
+    print('\nDecision quality, two-corridor world (short 20 m with a door seen 12 m in, '
+          'long 21 m), mean time to goal [s]')
+    head = (f'{"half-life s":>11} {"q":>4} | {"Dijkstra":>8} {"MDP":>7} {"oracle":>7} | '
+            f'{"MDP/oracle":>10} {"vs Dijkstra":>11} | {"tried short":>11} '
+            f'{"door belief":>11} {"wait s":>6}')
+    print(head)
+    print('-' * len(head))
+    for r in rows:
+        print(f'{r["half_life"]:>11.0f} {r["q"]:>4.1f} | {r["dijkstra"]:8.1f} {r["mdp"]:7.1f} '
+              f'{r["oracle"]:7.1f} | {r["mdp_over_oracle"]:10.3f} '
+              f'{100 * r["mdp_faster_than_dijkstra"]:10.1f}% | {r["tried_short"]:11.3f} '
+              f'{r["mean_door_belief"]:11.3f} {r["mean_wait_at_door"]:6.2f}')
+    print('vs Dijkstra: how much faster the MDP is; tried short: fraction of trials that '
+          'drove to the door; door belief: mean open-belief of the door edge at trial start.')
+
+
+# ---------------------------------------------------------------------- main
+def main(argv=None):
+    """Run the benchmark; prints the tables and writes the JSON results."""
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    p.add_argument('--quick', action='store_true', help='small configuration (a minute or two)')
+    p.add_argument('--part', choices=['all', 'vi', 'taxi', 'routes'], default='all')
+    p.add_argument('--out', default='', help='JSON output path')
+    p.add_argument('--vi-worker', type=int, help=argparse.SUPPRESS)
+    p.add_argument('--mode', default='full', help=argparse.SUPPRESS)
+    p.add_argument('--pymdp-worker', type=int, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.vi_worker:
+        return vi_worker(args.vi_worker, args.mode)
+    if args.pymdp_worker:
+        return pymdp_worker(args.pymdp_worker)
+    quick = args.quick
+    out = Path(args.out) if args.out else RESULTS / ('decision_quick.json' if quick
+                                                     else 'decision.json')
+    results = {'quick': quick, 'machine': f'{platform.node()} {platform.processor()} '
+               f'{os.cpu_count()} cpus', 'python': platform.python_version()}
+    if args.part in ('all', 'vi'):
+        sizes = [1_000, 10_000, 100_000] if quick else [1_000, 10_000, 100_000, 1_000_000]
+        pymdp = [1_000] if quick else sizes
+        results['value_iteration'] = part_vi(sizes, pymdp)
+        print_vi(results['value_iteration'])
+    if args.part in ('all', 'taxi'):
+        seeds = range(3) if quick else range(10)
+        limits = {'dyna50+optimistic': 1000, 'optimistic only': 10_000,
+                  'plain eps=0.1 a=0.1': 3000 if quick else 20_000}
+        if quick:
+            limits['optimistic only'] = 3000
+        results['taxi'] = part_taxi(seeds, limits)
+        print_taxi(results['taxi'])
+    if args.part in ('all', 'routes'):
+        trials = 300 if quick else 2000
+        half_lives = [3600.0] if quick else [300.0, 3600.0]
+        results['routes'] = part_routes([0.0, 0.2, 0.5, 0.8], trials, half_lives)
+        print_routes(results['routes'])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists() and args.part != 'all':
+        merged = json.loads(out.read_text())
+        merged.update(results)
+        results = merged
+    out.write_text(json.dumps(results, indent=1))
+    print(f'\nresults written to {out.relative_to(ROOT) if out.is_relative_to(ROOT) else out}')
+
+
+if __name__ == '__main__':
+    main()
