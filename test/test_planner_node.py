@@ -131,11 +131,6 @@ class Harness:
         return not spin_until(self.executor, lambda: len(self.plans) > seen, timeout=seconds)
 
 
-def received(grid):
-    """``grid`` as a subscriber sees it after DDS: resolution rounded to float32."""
-    return OccupancyGrid(grid.data, float(np.float32(grid.resolution)), grid.origin)
-
-
 def ends_at(x, y):
     def pred(msg):
         pts = msg_to_points(msg)
@@ -181,7 +176,7 @@ def room(ros, executor):
     grid = room_map()
     h.publish_world(grid, build_prm(grid, 600, k=10, robot_radius=RADIUS, seed=1))
     h.set_odom(1.0, 1.0)
-    return h, received(grid).inflate(RADIUS)
+    return h, grid.inflate(RADIUS)
 
 
 # ---------------------------------------------------------------------- real maps
@@ -192,8 +187,7 @@ def test_a_goal_on_each_real_map_gives_a_valid_plan(ros, executor):
         grid = OccupancyGrid.from_yaml(str(MAPS / f'{name}.yaml'))
         roadmap = build_prm(grid, SAMPLES[name], k=10, robot_radius=RADIUS, seed=0)
         h.publish_world(grid, roadmap)
-        # Checked on the map as received: the message carries a float32 resolution.
-        inflated = received(grid).inflate(RADIUS)
+        inflated = grid.inflate(RADIUS)  # the map as loaded from its YAML file
         # Start and goal: two far-apart milestones of the largest component, nudged off
         # the milestones to a free point nearby.
         labels = roadmap.components()
@@ -292,7 +286,7 @@ def test_identical_plans_are_not_republished_and_changes_replan(room):
     rm = build_prm(grid, 600, k=10, robot_radius=RADIUS, seed=1)
     h.roadmap_pub.publish(roadmap_to_markers(rm.nodes, rm.edges, 'map', h.stamp()))
     moved = h.wait_plan(ends_at(5.0, 1.0))
-    check_plan(moved, received(grid).inflate(RADIUS), (1.0, 1.0), (5.0, 1.0), 0.0)
+    check_plan(moved, grid.inflate(RADIUS), (1.0, 1.0), (5.0, 1.0), 0.0)
     assert msg_to_points(moved)[:, 1].max() > 2.7
 
 
@@ -309,7 +303,7 @@ def test_invalid_parameter_is_rejected(room):
 def test_start_fallbacks_and_grid_mode_without_roadmap(ros, executor):
     h = Harness(ros, executor, start=[1.0, 3.0, 0.0], algorithm='astar')
     grid = room_map()
-    inflated = received(grid).inflate(RADIUS)
+    inflated = grid.inflate(RADIUS)
     h.publish_world(grid)                      # no roadmap: plans on the grid
     h.send_goal(2.0, 1.0)
     msg = h.wait_plan(ends_at(2.0, 1.0))

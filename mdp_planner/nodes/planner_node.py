@@ -28,6 +28,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from visualization_msgs.msg import MarkerArray
 
+from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.core.roadmap import Roadmap
 from mdp_planner.core.search import ALGORITHMS, GRAPHS, GlobalPlanner, PlanSettings
 from mdp_planner.core.smoothing import METHODS
@@ -76,6 +77,20 @@ PARAMS = [
           'and no initialpose has arrived', check=_check_start),
 ]
 SETTINGS = {f.name for f in fields(PlanSettings)}
+
+
+def _decimal_resolution(grid: OccupancyGrid) -> OccupancyGrid:
+    """Undo the float32 rounding of ``info.resolution`` (0.05 arrives as 0.0500000007).
+
+    map_server resolutions are short decimals; the shortest decimal that rounds to the
+    same float32 recovers the YAML value, so the planner's cells line up exactly with the
+    map every other node loads from the file (a plan that grazes an inflated corner is
+    then free for them too).
+    """
+    res = float(str(np.float32(grid.resolution)))
+    if res == grid.resolution or np.float32(res) != np.float32(grid.resolution):
+        return grid
+    return OccupancyGrid(grid.data, res, grid.origin)
 
 
 class PlannerNode(Node):
@@ -174,7 +189,7 @@ class PlannerNode(Node):
         log = self.get_logger()
         if 'map' in inbox:
             try:
-                grid = msg_to_grid(inbox['map'])
+                grid = _decimal_resolution(msg_to_grid(inbox['map']))
             except ValueError as exc:
                 log.error(f'ignoring malformed map: {exc}')
             else:
@@ -187,7 +202,7 @@ class PlannerNode(Node):
                 log.info('keepout mask cleared')
             else:
                 try:
-                    self.planner.set_keepout(msg_to_grid(msg))
+                    self.planner.set_keepout(_decimal_resolution(msg_to_grid(msg)))
                     log.info('keepout mask received')
                 except ValueError as exc:
                     log.error(f'ignoring malformed keepout mask: {exc}')
