@@ -58,6 +58,7 @@ BELIEF_PARAMS = {'prior_model', 'prior_success', 'prior_strength', 'max_evidence
 MAX_PENDING_SCANS = 50
 WORKER_PERIOD = 0.5        # [s wall] the worker wakes at least this often (belief relaxation)
 MARKER_PERIOD = 1.0        # [s wall] edge_beliefs is published at most this often
+STATUS_PERIOD = 1.0        # [s wall] an unchanged decision_status is repeated this often
 
 
 def _parameters():
@@ -154,6 +155,7 @@ class DecisionNode(Node):
         self._need_solve = False
         self._solve_info = {'solver': None, 'iterations': 0, 'solve_time': 0.0}
         self._last_marker = -math.inf
+        self._last_status = -math.inf
 
         self.params = ParameterSet(self, _parameters(), on_change=self._on_params)
         self.route_pub = self.create_publisher(Path, 'route', RELIABLE)
@@ -357,17 +359,37 @@ class DecisionNode(Node):
     def _track(self, pose, p, now):
         """Current node for routing, and edge traversals for the beliefs."""
         xy = pose[:2]
-        self.current_node = self._snap(xy, p)
+        node = self._snap(xy, p)
+        route = self.followed if self.chooser.mode == 'roadmap' else np.zeros(0, np.int64)
+        if len(route):
+            # On a roadmap route, stay on it: the robot cuts corners and passes other nodes.
+            d = np.linalg.norm(self.roadmap.nodes[route] - xy, axis=1)
+            k = int(np.argmin(d))
+            slack = np.linalg.norm(self.roadmap.nodes[node] - xy) + p['node_reached_distance']
+            if d[k] <= max(3.0 * p['node_reached_distance'], slack):
+                node = int(route[k])
+        self.current_node = node
         dist, nearest = self.tree.query(xy)
         if dist > p['node_reached_distance']:
             return
         nearest = int(nearest)
         if self.reached_node is not None and nearest != self.reached_node:
-            u, v = sorted((self.reached_node, nearest))
-            e = self._edge_index(u, v)
-            if e >= 0:
-                self.beliefs.observe_open([e], p['traverse_evidence'], now)
+            edges = self._traversed(self.reached_node, nearest)
+            if len(edges):
+                self.beliefs.observe_open(edges, p['traverse_evidence'], now)
         self.reached_node = nearest
+
+    def _traversed(self, u, v) -> np.ndarray:
+        """Edges driven from node u to node v: the edge u-v, or the followed route's hops."""
+        e = self._edge_index(min(u, v), max(u, v))
+        if e >= 0:
+            return np.array([e])
+        route = self.followed
+        iu, iv = np.flatnonzero(route == u), np.flatnonzero(route == v)
+        if len(iu) and len(iv) and iu[0] < iv[0]:
+            hops = self.route_mdp.route_edges(route[iu[0]:iv[0] + 1])
+            return hops[hops >= 0]
+        return np.zeros(0, dtype=np.int64)
 
     def _edge_index(self, u, v) -> int:
         edges = self.roadmap.edges
@@ -496,10 +518,13 @@ class DecisionNode(Node):
             'solve_time': self._solve_info['solve_time'],
             'rejected_scans': self.rejected_scans,
         }
-        self._publish_status(status)
+        # odom comes at 50 Hz: publish what changed, and a heartbeat.
+        if status != self.last_status or time.monotonic() - self._last_status > STATUS_PERIOD:
+            self._publish_status(status)
 
     def _publish_status(self, status):
         self.last_status = status
+        self._last_status = time.monotonic()
         self.status_pub.publish(String(data=json.dumps(status)))
 
     def _publish_beliefs(self, p):
