@@ -1,5 +1,6 @@
 """MDP solvers: the seeds' worked numbers, exact linear solves, the epsilon bound."""
 
+import functools
 import itertools
 
 import numpy as np
@@ -145,12 +146,17 @@ def test_vi_and_pi_agree_with_an_exact_linear_solve(seed, gamma):
     np.testing.assert_allclose(q_from_v(mdp, V_star).max(axis=1), V_star, atol=1e-9)
 
 
+@functools.lru_cache(maxsize=None)
+def bound_case(seed):
+    mdp = random_mdp(200, 4, 3, 0.95, 10 + seed)
+    return mdp, exact_optimum(mdp)
+
+
 @pytest.mark.parametrize('stopping', ['bounds', 'residual'])
 @pytest.mark.parametrize('tol', [1e-2, 1e-4, 1e-6])
 def test_epsilon_optimality_bound_holds(stopping, tol):
     for seed in range(3):
-        mdp = random_mdp(200, 4, 3, 0.95, 10 + seed)
-        V_star = exact_optimum(mdp)
+        mdp, V_star = bound_case(seed)
         vi = value_iteration(mdp, tol=tol, stopping=stopping)
         err = np.abs(vi.V - V_star).max()
         assert vi.converged and err <= vi.bound <= tol
