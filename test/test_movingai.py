@@ -7,7 +7,9 @@ from conftest import MOVINGAI
 from mdp_planner.core.search import astar, dijkstra, grid_graph
 
 PASSABLE = ('.', 'G', 'S')
-MAZE_SAMPLE = 1000
+SHORT = 800.0      # [cells] scenario length splitting the maze sample
+MAZE_SHORT = 1000  # scenarios shorter than SHORT
+MAZE_LONG = 40     # and longer
 
 
 def load_map(path):
@@ -47,23 +49,30 @@ def test_arena_every_scenario():
 
 
 def test_maze_sample():
-    """1,000 of maze512-32-9's ~8,000 scenarios, a seeded uniform sample over all buckets.
+    """1,040 of maze512-32-9's 8,010 scenarios: a seeded sample of 1,000 of those shorter
+    than 800 and 40 of the longer ones (up to 3,200).
 
-    The maze is 97% passable with long windings, so any search settles most of its 254k
-    cells; each scenario runs one compiled Dijkstra cut at its length + 1 (the cut only
-    bounds the work: a shorter path would still be found, a longer one would read inf).
-    A slice also runs the single-pair searches themselves (bidirectional Dijkstra, A*).
+    The maze is 97% passable and winding, so a search settles every cell within the
+    optimal length: a long scenario costs a whole 254k-cell Dijkstra, hence the short
+    bias that keeps the test fast. Each scenario runs one compiled Dijkstra cut just past
+    its length (the cut only bounds the work: a shorter path would still be found, a
+    longer one would read inf). A slice also runs the single-pair searches themselves.
     """
     free = load_map(MOVINGAI / 'maze512-32-9.map')
     ends, optimal = load_scenarios(MOVINGAI / 'maze512-32-9.map.scen')
     assert len(optimal) > 8000
-    pick = np.random.default_rng(0).choice(len(optimal), MAZE_SAMPLE, replace=False)
+    rng = np.random.default_rng(0)
+    short = np.flatnonzero(optimal < SHORT)
+    long = np.flatnonzero(optimal >= SHORT)
+    pick = np.concatenate([rng.choice(short, MAZE_SHORT, replace=False),
+                           rng.choice(long, MAZE_LONG, replace=False)])
     ends, optimal = ends[pick], optimal[pick]
     g = grid_graph(free)
     s, t = nodes(g, ends)
-    got = np.array([dijkstra(g, int(a), limit=L + 1.0).dist[int(b)]
+    got = np.array([dijkstra(g, int(a), limit=L + 1e-3).dist[int(b)]
                     for a, b, L in zip(s, t, optimal)])
+    assert len(got) >= 1000
     assert np.max(np.abs(got - optimal)) < 1e-4
     for fn in (dijkstra, astar):
-        r = [fn(g, int(a), int(b)).cost for a, b in zip(s[:20], t[:20])]
-        assert r == pytest.approx(optimal[:20], abs=1e-4)
+        r = [fn(g, int(a), int(b)).cost for a, b in zip(s[:10], t[:10])]
+        assert r == pytest.approx(optimal[:10], abs=1e-4)

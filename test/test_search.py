@@ -146,11 +146,11 @@ def random_graph(rng, kind):
 
 @pytest.mark.parametrize('kind', ['euclidean', 'stretched', 'abstract', 'directed'])
 def test_agrees_with_networkx(kind):
-    """600+ random graphs x 5 queries per kind: Dijkstra, A*, BFS and trees vs networkx."""
+    """300 random graphs x 3 queries per kind: Dijkstra, A*, BFS and trees vs networkx."""
     rng = np.random.default_rng({'euclidean': 0, 'stretched': 1, 'abstract': 2,
                                  'directed': 3}[kind])
     checked = 0
-    for _ in range(150):
+    for _ in range(300):
         n, e, w, pts = random_graph(rng, 'stretched' if kind == 'directed' else kind)
         directed = kind == 'directed'
         g = Graph.from_edges(n, e, w, coords=pts, directed=directed)
@@ -159,7 +159,7 @@ def test_agrees_with_networkx(kind):
         for (a, b), x in zip(e.tolist(), w.tolist()):
             if not ref.has_edge(a, b) or ref[a][b]['weight'] > x:
                 ref.add_edge(a, b, weight=x)
-        for s, t in rng.integers(0, n, (5, 2)).tolist():
+        for s, t in rng.integers(0, n, (3, 2)).tolist():
             try:
                 want = nx.dijkstra_path_length(ref, s, t)
                 hops = nx.shortest_path_length(ref, s, t)
@@ -179,7 +179,7 @@ def test_agrees_with_networkx(kind):
             assert bfs(g, s, t).hops == hops
             assert dijkstra(g, s).dist[t] == pytest.approx(want, rel=1e-9, abs=1e-12)
             checked += 1
-    assert checked == 750
+    assert checked == 900
 
 
 def test_shaped_asymmetric_graph_agrees_with_networkx():

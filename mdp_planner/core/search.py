@@ -4,8 +4,8 @@ Dijkstra 1959 ("A note on two problems in connexion with graphs"), A* after Hart
 Raphael 1968, breadth-first search for hop counts. A :class:`Graph` is a directed CSR
 matrix built once per roadmap (or grid); every search runs scipy.sparse.csgraph's compiled
 Dijkstra on it, because a Python heap loop (:func:`dijkstra_heap`, kept as the measured
-alternative) is 20-50x slower at 10k-100k nodes. Early exit, which scipy lacks, comes from
-its distance ``limit``:
+alternative) is about 20x slower at 10k-100k nodes (benchmarks/planner.py). Early exit,
+which scipy lacks, comes from its distance ``limit``:
 
 * single-pair Dijkstra is bidirectional: one search from each end, each cut at ``lam``;
   the best ``d_s(u) + w(u, v) + d_t(v)`` over edges is exact once it is <= ``2 lam``
