@@ -54,7 +54,9 @@ def msg_to_grid(msg: OccupancyGridMsg) -> OccupancyGrid:
         raise ValueError(f'map is empty ({w} x {h} cells)')
     if len(msg.data) != w * h:
         raise ValueError(f'map data has {len(msg.data)} cells, header says {w} x {h}')
-    res = float(msg.info.resolution)
+    # The message carries float32: 0.05 arrives as 0.0500000007. Take the shortest decimal
+    # that rounds to the same float32, so every node's cells match the map file's.
+    res = float(str(np.float32(msg.info.resolution)))
     if not math.isfinite(res) or res <= 0.0:
         raise ValueError(f'map resolution must be > 0, got {res}')
     data = np.frombuffer(memoryview(msg.data).cast('B'), dtype=np.int8).reshape(h, w)
