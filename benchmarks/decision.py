@@ -366,7 +366,7 @@ def print_taxi(result):
 SPEED = 0.22             # [m/s]
 SCAN_PERIOD = 0.1        # [s] sim_node scans at 10 Hz
 BLOCKED_COST = 100.0     # [s] ~ 12 m in, 12 m back and the 1 m longer corridor at 0.22 m/s
-NODE_DEFAULTS = dict(prior=0.95, strength=10.0, max_evidence=50.0, scan_evidence=1.0,
+NODE_DEFAULTS = dict(prior=0.95, strength=10.0, max_evidence=500.0, scan_evidence=1.0,
                      traverse_evidence=1.0, margin=0.1, half_life=3600.0)
 
 
@@ -465,12 +465,12 @@ class BeliefAgent:
         return t, tried, waited
 
 
-def run_routes(q, trials, half_life, seed=0):
+def run_routes(q, trials, half_life, blocked_cost=BLOCKED_COST, seed=0):
     """One shut-probability ``q``: the three strategies on the same seeded trials."""
     sim = CorridorSim()
     rng = np.random.default_rng(seed)
     shut = rng.random(trials) < q
-    agent = BeliefAgent(sim, half_life)
+    agent = BeliefAgent(sim, half_life, blocked_cost=blocked_cost)
     clock, times, tried, waits, door_belief = 0.0, [], [], [], []
     for s in shut:
         agent.beliefs.relax(clock)
@@ -483,7 +483,8 @@ def run_routes(q, trials, half_life, seed=0):
     d = np.array([sim.dijkstra(bool(s)) for s in shut])
     o = np.array([sim.oracle(bool(s)) for s in shut])
     m = np.array(times)
-    return {'q': q, 'half_life': half_life, 'trials': trials, 'shut_fraction': float(shut.mean()),
+    return {'q': q, 'half_life': half_life, 'blocked_cost': blocked_cost, 'trials': trials,
+            'shut_fraction': float(shut.mean()),
             'dijkstra': float(d.mean()), 'mdp': float(m.mean()), 'oracle': float(o.mean()),
             'mdp_over_oracle': float(m.mean() / o.mean()),
             'mdp_faster_than_dijkstra': float(1.0 - m.mean() / d.mean()),
@@ -493,12 +494,15 @@ def run_routes(q, trials, half_life, seed=0):
             'sim_hours': clock / 3600.0}
 
 
-def part_routes(qs, trials, half_lives):
-    """Part 3: every (half-life, q) pair."""
+def part_routes(qs, trials, configs):
+    """Part 3: every q for each (half-life [s], blocked_cost [s]) configuration."""
     rows = []
-    jobs = [(q, h) for h in half_lives for q in qs]
-    for q, h in tqdm(jobs, desc='corridor world', unit='run'):
-        rows.append(run_routes(q, trials, h))
+    jobs = [(q, h, f) for h, f in configs for q in qs]
+    for q, h, f in tqdm(jobs, desc='corridor world', unit='run'):
+        try:
+            rows.append(run_routes(q, trials, h, f))
+        except RuntimeError as exc:
+            rows.append({'q': q, 'half_life': h, 'blocked_cost': f, 'error': str(exc)})
     return rows
 
 
@@ -506,16 +510,24 @@ def print_routes(rows):
     """Print part 3's table."""
     print('\nDecision quality, two-corridor world (short 20 m with a door seen 12 m in, '
           'long 21 m), mean time to goal [s]')
-    head = (f'{"half-life s":>11} {"q":>4} | {"Dijkstra":>8} {"MDP":>7} {"oracle":>7} | '
+    head = (f'{"half-life s":>11} {"fail s":>6} {"q":>4} | {"Dijkstra":>8} {"MDP":>7} '
+            f'{"oracle":>7} | '
             f'{"MDP/oracle":>10} {"vs Dijkstra":>11} | {"tried short":>11} '
             f'{"door belief":>11} {"wait s":>6}')
     print(head)
     print('-' * len(head))
     for r in rows:
-        print(f'{r["half_life"]:>11.0f} {r["q"]:>4.1f} | {r["dijkstra"]:8.1f} {r["mdp"]:7.1f} '
+        if 'error' in r:
+            print(f'{r["half_life"]:>11.0f} {r["blocked_cost"]:>6.0f} {r["q"]:>4.1f} | '
+                  f'{r["error"]}')
+            continue
+        print(f'{r["half_life"]:>11.0f} {r["blocked_cost"]:>6.0f} {r["q"]:>4.1f} | '
+              f'{r["dijkstra"]:8.1f} {r["mdp"]:7.1f} '
               f'{r["oracle"]:7.1f} | {r["mdp_over_oracle"]:10.3f} '
               f'{100 * r["mdp_faster_than_dijkstra"]:10.1f}% | {r["tried_short"]:11.3f} '
               f'{r["mean_door_belief"]:11.3f} {r["mean_wait_at_door"]:6.2f}')
+    print('fail s: blocked_cost, the MDP\'s time lost per failed try (decision_node default '
+          '10 s; 100 s fits this world: 12 m in and back plus the 1 m longer corridor)')
     print('vs Dijkstra: how much faster the MDP is; tried short: fraction of trials that '
           'drove to the door; door belief: mean open-belief of the door edge at trial start.')
 
@@ -555,8 +567,9 @@ def main(argv=None):
         print_taxi(results['taxi'])
     if args.part in ('all', 'routes'):
         trials = 300 if quick else 2000
-        half_lives = [3600.0] if quick else [300.0, 3600.0]
-        results['routes'] = part_routes([0.0, 0.2, 0.5, 0.8], trials, half_lives)
+        configs = ([(3600.0, BLOCKED_COST)] if quick else
+                   [(300.0, BLOCKED_COST), (3600.0, BLOCKED_COST), (3600.0, 10.0)])
+        results['routes'] = part_routes([0.0, 0.2, 0.5, 0.8], trials, configs)
         print_routes(results['routes'])
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists() and args.part != 'all':

@@ -81,8 +81,10 @@ def _parameters():
               'an obstacle across an edge', low=0.0, high=100.0),
         Param('traverse_evidence', 1.0, 'Open pseudo-observations added per traversal of '
               'an edge', low=0.0, high=100.0),
-        Param('max_evidence', 50.0, 'Cap on the evidence per edge beyond the prior '
-              '(pseudo-observations)', low=0.0, high=1e6),
+        Param('max_evidence', 500.0, 'Cap on the evidence per edge beyond the prior '
+              '(pseudo-observations). It sets the lowest belief p_min, so a robot in front '
+              'of a blocker waits at most until (1 - p_min) / p_min * blocked_cost exceeds '
+              'the detour', low=0.0, high=1e6),
         Param('blocked_belief', 0.5, 'An edge whose open-belief is below this is reported '
               'as believed blocked (decision_status, red in edge_beliefs)', low=0.0,
               high=1.0),
