@@ -80,12 +80,15 @@ def render(record: RunRecord, out_path: str) -> None:
     ax.plot(*record.start[:2], 'o', color='#2ca02c', ms=11, mec='k', label='start')
     ax.plot(*record.goal[:2], '*', color='#ffbf00', ms=18, mec='k', label='goal')
 
-    # Zoom on what happened, with a margin, instead of the whole (mostly unknown) image.
+    # Zoom on what happened (start, goal, plans, routes, trajectory) with a margin, not on
+    # the whole image, which is mostly unknown space on real maps.
     pts = [record.start[:2], record.goal[:2]] + [r[1:3] for r in record.trajectory]
-    if record.roadmap and record.roadmap['nodes']:
-        pts += record.roadmap['nodes']
+    for path in record.plans[:1] + record.routes:
+        pts += path['points']
     pts = np.asarray(pts, dtype=float)
-    lo, hi = pts.min(axis=0) - 0.5, pts.max(axis=0) + 0.5
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    margin = max(1.0, 0.15 * float((hi - lo).max()))
+    lo, hi = lo - margin, hi + margin
     ax.set_xlim(max(lo[0], xmin), min(hi[0], xmax))
     ax.set_ylim(max(lo[1], ymin), min(hi[1], ymax))
     s = record.summary()
