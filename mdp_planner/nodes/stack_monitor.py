@@ -25,6 +25,8 @@ from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
 from mdp_planner.tools.record import RunRecord
 
+STOPPED_SPEED = 0.02  # [m/s, rad/s] below this the robot counts as at rest
+
 
 def point_along(points: np.ndarray, distance: float) -> np.ndarray:
     """The point ``distance`` [m] along the polyline ``points`` (clamped to its ends)."""
@@ -95,7 +97,10 @@ class StackMonitor(Node):
             self.record.add_pose(t, x, y, yaw, v)
             self.record.sim_time = t
             gx, gy = self.record.goal[:2]
-            if self.goal_sent and math.hypot(x - gx, y - gy) <= self.record.goal_tolerance:
+            # Arrived means at rest at the goal, not passing through its circle.
+            at_rest = v < STOPPED_SPEED and abs(msg.twist.twist.angular.z) < STOPPED_SPEED
+            if (self.goal_sent and at_rest
+                    and math.hypot(x - gx, y - gy) <= self.record.goal_tolerance):
                 if not self.record.success:
                     self.record.events.append(f'{t:.2f}: reached the goal')
                 self.record.success = True
