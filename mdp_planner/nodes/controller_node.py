@@ -29,6 +29,7 @@ import numpy as np
 import rclpy
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry, Path
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import LaserScan
@@ -46,6 +47,8 @@ SHIPPED_MODEL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__f
 DEFAULT_OBS = dict(n_sectors=24, max_target_distance=5.0, lookahead=0.6, max_linear=0.22,
                    max_angular=2.84, range_max=3.5)
 TRAVEL_CONE = math.radians(35.0)  # [rad] half-angle of the "direction of travel" for safety
+WATCHDOG_PERIOD = 0.25       # [s wall] how often the wall-clock watchdog looks
+WATCHDOG_MIN_SILENCE = 1.0   # [s wall] odometry silence that always stops the robot
 
 
 def _stamp_s(stamp) -> float:
@@ -84,6 +87,7 @@ class ControllerNode(Node):
         self._pose = None  # (x, y, yaw) [m, m, rad]
         self._vel = (0.0, 0.0)
         self._odom_time = None  # node-clock seconds of the last good odometry
+        self._odom_wall = None  # time.monotonic() of the last good odometry
         self._odom_frame = ''
         self._scan = None
         self._scan_time = None
@@ -101,6 +105,9 @@ class ControllerNode(Node):
         self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
         self.create_subscription(LaserScan, 'scan', self.scan_callback, SENSOR)
         self._timer = self.create_timer(1.0 / self.params['control_rate'], self.timer_callback)
+        # On sim time the control timer stops with the simulator's clock; this one does not.
+        self.create_timer(WATCHDOG_PERIOD, self.watchdog_callback,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     # ------------------------------------------------------------------ parameters
     def _make_pursuit(self) -> PurePursuit:
@@ -192,6 +199,7 @@ class ControllerNode(Node):
             return
         self._pose, self._vel = (x, y, yaw), (v, omega)
         self._odom_time = self._now()
+        self._odom_wall = time.monotonic()
         self._odom_frame = msg.header.frame_id
 
     def scan_callback(self, msg: LaserScan):
@@ -243,6 +251,19 @@ class ControllerNode(Node):
         rel = np.angle(np.exp(1j * angles))
         valid = np.isfinite(ranges) & (ranges >= self._scan.range_min)
         return bool(np.any(valid & (np.abs(rel) <= TRAVEL_CONE) & (ranges < d)))
+
+    def watchdog_callback(self):
+        """Stop on silent odometry measured on the wall clock (sim time may have stopped)."""
+        if self._stopped:
+            return
+        limit = max(self.params['odom_timeout'], WATCHDOG_MIN_SILENCE)
+        if self._odom_wall is None or time.monotonic() - self._odom_wall > limit:
+            self.get_logger().warning(f'no odometry for {limit:.1f} s of wall time: stopping')
+            self._stop()
+        elif self.cmd_pub.get_subscription_count() == 0:
+            self.get_logger().warning('nobody subscribes to cmd_vel: stopping',
+                                      throttle_duration_sec=5.0)
+            self._stop()
 
     def timer_callback(self):
         t0 = time.perf_counter()
