@@ -77,6 +77,7 @@ PARAMS = [
           'and no initialpose has arrived', check=_check_start),
 ]
 SETTINGS = {f.name for f in fields(PlanSettings)}
+START_GRACE = 2.0  # [s wall] a goal waits this long after start-up for the first odometry
 
 
 def _decimal_resolution(grid: OccupancyGrid) -> OccupancyGrid:
@@ -120,6 +121,7 @@ class PlannerNode(Node):
         self.create_subscription(PoseWithCovarianceStamped, 'initialpose',
                                  self.initialpose_callback, RELIABLE)
         self.create_subscription(PoseStamped, 'goal_pose', self.goal_callback, RELIABLE)
+        self._started = time.monotonic()
         self._worker = threading.Thread(target=self._run, name='planner', daemon=True)
         self._worker.start()
 
@@ -147,7 +149,10 @@ class PlannerNode(Node):
 
     def odom_callback(self, msg):
         """Remember the robot pose (odom is taken to coincide with the map frame)."""
+        first = self._odom is None
         self._odom = pose_xy_yaw(msg.pose.pose)
+        if first and self._goal is not None:
+            self._post(_replan=True)  # a goal held for the robot's pose
 
     def initialpose_callback(self, msg):
         """Remember an RViz initial pose as the start (used while no odom arrives)."""
@@ -237,6 +242,16 @@ class PlannerNode(Node):
         if error:
             log.error(f'rejected goal: {error}; publishing an empty plan')
             self._publish(np.zeros((0, 2)), None)
+            return
+        if self.planner.grid is None:
+            # A restarted planner can hear a goal before the latched map: keep the goal and
+            # plan when the map arrives, rather than reject it.
+            log.info('goal received before the map: planning when the map arrives')
+            return
+        wait = START_GRACE - (time.monotonic() - self._started)
+        if self._odom is None and self._initial is None and wait > 0.0:
+            log.info('goal received before odometry: waiting for the robot pose')
+            threading.Timer(wait, self._post, kwargs={'_replan': True}).start()
             return
         settings = PlanSettings(**{k: v for k, v in values.items() if k in SETTINGS})
         start = self._start()
