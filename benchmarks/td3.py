@@ -337,8 +337,11 @@ def main(argv=None):
         results['throughput'] = run_throughput(args)
     if 'nav' in parts:
         results['nav'] = run_nav(args)
-    name = 'td3_quick.json' if args.quick else 'td3.json'
-    (RESULTS / name).write_text(json.dumps(results, indent=2) + '\n')
+    # Merge into the results of earlier runs, so that one part can be re-run alone.
+    path = RESULTS / ('td3_quick.json' if args.quick else 'td3.json')
+    merged = json.loads(path.read_text()) if path.exists() else {}
+    merged.update(results)
+    path.write_text(json.dumps(merged, indent=2) + '\n')
     print(table(results))
 
 

@@ -48,7 +48,9 @@ OBS_CONFIG = dict(n_sectors=24, max_target_distance=1.0, lookahead=0.6, range_ma
                   max_linear=0.22, max_angular=2.84, control_dt=0.1)
 TRAIN_GOAL_RADIUS = 0.1  # [m] training episodes end this close (the node stops at 0.15)
 EVAL_GOAL_RADIUS = 0.15  # [m] = controller_node's default goal_tolerance
-MAX_STEPS = 600  # 60 s per episode: routes through doors can be 8 m long
+MAX_STEPS = 600  # [steps] episode limit, raised per episode for long routes (see below)
+ROUTE_MARGIN = 0.2  # [m] routes keep this far from obstacles where they can (the stack's
+#                     robot_radius: its planner inflates the map by this much)
 ROUTE_CLEARANCE = 0.4  # [m] routes prefer cells at least this far from obstacles
 EVAL_SEED = 10_000_000  # train-time evaluation seeds start here (benchmarks use 20_000_000)
 
@@ -57,7 +59,7 @@ CURRICULUM = ((0.1, 'empty'), (0.3, 'cluttered'), (0.6, 'mixed'))
 
 
 # ---------------------------------------------------------------------- routes
-def plan_route(grid: OccupancyGrid, start, goal, robot_radius: float = 0.105,
+def plan_route(grid: OccupancyGrid, start, goal, robot_radius: float = ROUTE_MARGIN,
                prefer_clearance: float = ROUTE_CLEARANCE, weight: float = 3.0,
                allow_unknown: bool = False) -> np.ndarray:
     """Shortest 8-connected grid route (N, 2) [m] from ``start`` to ``goal`` (map frame).
@@ -108,12 +110,15 @@ class RouteFollowEnv(gym.Wrapper):
     The observation's target entries are those of the point ``lookahead`` [m] ahead of the
     robot's progress on the route (``max_target_distance`` of the env normalises them),
     and the env's straight-line progress reward is replaced by progress along the route.
-    ``info['route']`` holds the route; ``info['time']`` the elapsed time [s].
+    The episode limit grows with the route: at least the env's ``max_steps``, and the time
+    to drive the route at half the top speed plus 10 s. ``info['route']`` holds the route,
+    ``info['time']`` the elapsed time [s].
     """
 
     def __init__(self, env, lookahead: float = OBS_CONFIG['lookahead']):
         super().__init__(env)
         self.lookahead = float(lookahead)
+        self._base_max_steps = env.unwrapped.max_steps
         self.tracker: Optional[PathTracker] = None
         self._progress = 0.0
         self._distance = 0.0
@@ -144,9 +149,19 @@ class RouteFollowEnv(gym.Wrapper):
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
         nav = self.nav
-        route = plan_route(nav.grid, self._pose()[:2], nav.target, nav.robot.radius,
-                           allow_unknown=nav.allow_unknown)
+        try:
+            route = plan_route(nav.grid, self._pose()[:2], nav.target, ROUTE_MARGIN,
+                               allow_unknown=nav.allow_unknown)
+        except ValueError:
+            # Too tight for the stack's margin: any way the body fits through.
+            route = plan_route(nav.grid, self._pose()[:2], nav.target,
+                               nav.robot.radius + 0.5 * nav.grid.resolution,
+                               allow_unknown=nav.allow_unknown)
         self.tracker = PathTracker(route)
+        # Time for the route at half the top speed, and 10 s more: a long route through
+        # two doors must not be cut off by a fixed limit.
+        need = 2.0 * self.tracker.length / nav.robot.max_linear + 10.0
+        nav.max_steps = max(self._base_max_steps, int(math.ceil(need / nav.control_dt)))
         obs = self._rewrite(obs)
         self._progress = self.tracker.progress
         self._distance = info['distance']
