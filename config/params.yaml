@@ -49,7 +49,8 @@ decision_node:
 
 controller_node:
   ros__parameters:
-    controller_type: td3     # td3 (learned) or pure_pursuit (also the fallback without a model)
+    controller_type: pure_pursuit  # or td3 (learned; see README: pure pursuit is the stack default
+                                   # because it had no collision in the end-to-end drives)
     model_path: ""           # empty: the shipped mdp_planner/models/local_controller_td3.pt
     lookahead: 0.6           # [m] point ahead on the route steered to (the model's training value)
     goal_tolerance: 0.15     # [m] stop this close to the route's last point
