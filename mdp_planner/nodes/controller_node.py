@@ -26,11 +26,9 @@ import time
 from typing import Optional
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry, Path
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import LaserScan
 
@@ -39,6 +37,7 @@ from mdp_planner.core.td3 import TD3, ModelLoadError
 from mdp_planner.nodes.conversions import msg_to_points, pose_xy_yaw
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
+from mdp_planner.nodes.spin import spin_node
 from mdp_planner.sim.nav_env import SectorBinner, action_to_command, build_observation
 
 SHIPPED_MODEL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
@@ -303,15 +302,7 @@ class ControllerNode(Node):
 
 def main(args=None):
     """Run controller_node until Ctrl-C."""
-    rclpy.init(args=args)
-    node = ControllerNode()
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(ControllerNode, args)
 
 
 if __name__ == '__main__':

@@ -29,11 +29,9 @@ import threading
 import time
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import Point
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry, Path
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from scipy.spatial import cKDTree
 from sensor_msgs.msg import LaserScan
@@ -50,6 +48,7 @@ from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_grid, msg_to
                                            path_to_msg, pose_xy_yaw)
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
+from mdp_planner.nodes.spin import spin_node
 
 SOLVERS = ('value_iteration', 'policy_iteration', 'q_learning')
 PRIORS = ('constant', 'logistic')
@@ -595,15 +594,7 @@ def _distance_to_polyline(point, poly) -> float:
 
 def main(args=None):
     """Run decision_node until interrupted."""
-    rclpy.init(args=args)
-    node = DecisionNode()
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(DecisionNode, args)
 
 
 if __name__ == '__main__':

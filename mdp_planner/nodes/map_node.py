@@ -15,9 +15,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-import rclpy
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from visualization_msgs.msg import MarkerArray
 
@@ -28,6 +26,7 @@ from mdp_planner.core.roadmap import (CONNECTIONS, DEFAULT_SAMPLER, NARROW_FRACT
 from mdp_planner.nodes.conversions import grid_to_msg, roadmap_to_markers
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED
+from mdp_planner.nodes.spin import spin_node
 
 MAP_PARAMS = {'yaml_filename', 'keepout_filename', 'frame_id'}
 AUTO_PER_SQRT_M2 = 200.0     # milestones per sqrt(m^2) of free space when n_samples is 0
@@ -192,15 +191,7 @@ class MapNode(Node):
 
 def main(args=None):
     """Run map_node until interrupted."""
-    rclpy.init(args=args)
-    node = MapNode()
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(MapNode, args)
 
 
 if __name__ == '__main__':

@@ -20,11 +20,9 @@ import time
 from dataclasses import fields
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry, Path
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from visualization_msgs.msg import MarkerArray
 
@@ -36,6 +34,7 @@ from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_grid, path_t
                                            pose_xy_yaw)
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
+from mdp_planner.nodes.spin import spin_node
 
 
 def _check_start(value):
@@ -296,15 +295,7 @@ class PlannerNode(Node):
 
 def main(args=None):
     """Run planner_node until interrupted."""
-    rclpy.init(args=args)
-    node = PlannerNode()
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(PlannerNode, args)
 
 
 if __name__ == '__main__':

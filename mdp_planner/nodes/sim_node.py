@@ -23,11 +23,9 @@ import math
 import threading
 import time
 
-import rclpy
 from geometry_msgs.msg import PoseArray, Twist
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.time import Time
 from rosgraph_msgs.msg import Clock
@@ -39,6 +37,7 @@ from mdp_planner.core.occupancy import MapLoadError, OccupancyGrid
 from mdp_planner.nodes.conversions import msg_to_grid, pose_xy_yaw, yaw_to_quaternion
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
+from mdp_planner.nodes.spin import spin_node
 from mdp_planner.sim.world import TWO_PI, LidarConfig, RobotConfig, World
 
 #: parameters whose change rebuilds the world (robot pose kept)
@@ -387,15 +386,7 @@ class SimNode(Node):
 
 def main(args=None):
     """Run sim_node until interrupted."""
-    rclpy.init(args=args)
-    node = SimNode()
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(SimNode, args)
 
 
 if __name__ == '__main__':
