@@ -14,7 +14,7 @@ A progress bar shows the running mean return; every ``--eval-every`` steps the p
 evaluated on held-back seeds, logged to CSV, and the best model so far is kept. The final
 output is an actor-only model file plus a full checkpoint (to continue training).
 
-    train --steps 150000 --out mdp_planner/models/local_controller_td3.pt
+    train            # the defaults are the shipped model's settings (about 20 min)
 """
 
 from __future__ import annotations
@@ -382,17 +382,17 @@ def main(argv=None):
     p.add_argument('--log-dir', default='runs/local_controller',
                    help='CSV log, curve PNG, best model and checkpoint')
     p.add_argument('--eval-every', type=int, default=10_000)
-    p.add_argument('--eval-episodes', type=int, default=30,
+    p.add_argument('--eval-episodes', type=int, default=25,
                    help='held-back episodes per difficulty at each evaluation')
     p.add_argument('--threads', type=int, default=1, help='torch threads')
-    p.add_argument('--width', type=int, default=256)
+    p.add_argument('--width', type=int, default=128)
     p.add_argument('--depth', type=int, default=2)
     p.add_argument('--lr', type=float, default=1e-3)
     p.add_argument('--gamma', type=float, default=0.99)
-    p.add_argument('--batch', type=int, default=256)
+    p.add_argument('--batch', type=int, default=128)
     p.add_argument('--buffer', type=int, default=300_000)
     p.add_argument('--starts', type=int, default=5_000)
-    p.add_argument('--noise', type=float, default=0.2, help='exploration noise sigma')
+    p.add_argument('--noise', type=float, default=0.1, help='exploration noise sigma')
     args = p.parse_args(argv)
     summary = train(args)
     print(json.dumps(summary, indent=2, default=float))
