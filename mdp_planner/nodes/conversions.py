@@ -66,6 +66,22 @@ def msg_to_grid(msg: OccupancyGridMsg) -> OccupancyGrid:
 
 
 # ---------------------------------------------------------------------- roadmap
+def list_marker(ns: str, marker_id: int, marker_type: int, frame_id: str, stamp,
+                scale: float, color: ColorRGBA) -> Marker:
+    """An ADD marker of ``marker_type`` (a *_LIST type) with an identity pose, no points yet."""
+    marker = Marker()
+    marker.header.frame_id = frame_id
+    marker.header.stamp = stamp
+    marker.ns = ns
+    marker.id = marker_id
+    marker.type = marker_type
+    marker.action = Marker.ADD
+    marker.pose.orientation.w = 1.0
+    marker.scale.x = marker.scale.y = marker.scale.z = float(scale)
+    marker.color = color
+    return marker
+
+
 def roadmap_to_markers(nodes: np.ndarray, edges: np.ndarray, frame_id: str, stamp,
                        node_scale: float = 0.05, edge_scale: float = 0.01) -> MarkerArray:
     """Build the roadmap marker array of DESIGN.md's contract.
@@ -76,30 +92,28 @@ def roadmap_to_markers(nodes: np.ndarray, edges: np.ndarray, frame_id: str, stam
     nodes = np.asarray(nodes, dtype=np.float64).reshape(-1, 2)
     edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     points = [Point(x=float(x), y=float(y), z=0.0) for x, y in nodes]
-    node_marker = Marker()
-    node_marker.header.frame_id = frame_id
-    node_marker.header.stamp = stamp
-    node_marker.ns = 'nodes'
-    node_marker.id = 0
-    node_marker.type = Marker.SPHERE_LIST
-    node_marker.action = Marker.ADD
-    node_marker.pose.orientation.w = 1.0
-    node_marker.scale.x = node_marker.scale.y = node_marker.scale.z = node_scale
-    node_marker.color = ColorRGBA(r=0.1, g=0.4, b=0.9, a=0.8)
+    node_marker = list_marker('nodes', 0, Marker.SPHERE_LIST, frame_id, stamp, node_scale,
+                              ColorRGBA(r=0.1, g=0.4, b=0.9, a=0.8))
     node_marker.points = points
-    edge_marker = Marker()
-    edge_marker.header.frame_id = frame_id
-    edge_marker.header.stamp = stamp
-    edge_marker.ns = 'edges'
-    edge_marker.id = 1
-    edge_marker.type = Marker.LINE_LIST
-    edge_marker.action = Marker.ADD
-    edge_marker.pose.orientation.w = 1.0
-    edge_marker.scale.x = edge_scale
-    edge_marker.color = ColorRGBA(r=0.5, g=0.5, b=0.5, a=0.5)
+    edge_marker = list_marker('edges', 1, Marker.LINE_LIST, frame_id, stamp, edge_scale,
+                              ColorRGBA(r=0.5, g=0.5, b=0.5, a=0.5))
     edge_marker.points = [points[i] for i in edges.ravel()]
     out = MarkerArray()
     out.markers = [node_marker, edge_marker]
+    return out
+
+
+def edge_belief_markers(nodes, edges, belief, frame_id: str, stamp,
+                        width: float = 0.03) -> MarkerArray:
+    """A LINE_LIST over the roadmap edges, each coloured from red (belief 0) to green (1)."""
+    marker = list_marker('edge_beliefs', 0, Marker.LINE_LIST, frame_id, stamp, width,
+                         ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0))
+    ends = np.asarray(nodes)[np.asarray(edges, dtype=np.int64).ravel()]
+    marker.points = [Point(x=float(x), y=float(y), z=0.02) for x, y in ends]
+    b = np.clip(np.repeat(np.asarray(belief, dtype=np.float64), 2), 0.0, 1.0)
+    marker.colors = [ColorRGBA(r=float(1.0 - v), g=float(v), b=0.0, a=0.9) for v in b]
+    out = MarkerArray()
+    out.markers = [marker]
     return out
 
 

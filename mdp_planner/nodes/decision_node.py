@@ -29,14 +29,13 @@ import threading
 import time
 
 import numpy as np
-from geometry_msgs.msg import Point
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry, Path
 from rclpy.node import Node
 from scipy.spatial import cKDTree
 from sensor_msgs.msg import LaserScan
-from std_msgs.msg import ColorRGBA, String
-from visualization_msgs.msg import Marker, MarkerArray
+from std_msgs.msg import String
+from visualization_msgs.msg import MarkerArray
 
 from mdp_planner.core.beliefs import (EdgeBeliefs, MappedObstacles, blocked_edges,
                                       check_scan, scan_points)
@@ -44,8 +43,8 @@ from mdp_planner.core.mdp import logistic_prior
 from mdp_planner.core.qlearning import QLearning
 from mdp_planner.core.roadmap import Roadmap
 from mdp_planner.core.route_mdp import RouteChooser, RouteEnv, RouteMDP
-from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_grid, msg_to_points,
-                                           path_to_msg, pose_xy_yaw)
+from mdp_planner.nodes.conversions import (edge_belief_markers, markers_to_graph, msg_to_grid,
+                                           msg_to_points, path_to_msg, pose_xy_yaw)
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
 from mdp_planner.nodes.spin import spin_node
@@ -543,28 +542,6 @@ class DecisionNode(Node):
         if self._worker.is_alive():
             self._worker.join(timeout=2.0)
         return super().destroy_node()
-
-
-def edge_belief_markers(nodes, edges, belief, frame_id: str, stamp,
-                        width: float = 0.03) -> MarkerArray:
-    """A LINE_LIST over the roadmap edges, each coloured from red (belief 0) to green (1)."""
-    marker = Marker()
-    marker.header.frame_id = frame_id
-    marker.header.stamp = stamp
-    marker.ns = 'edge_beliefs'
-    marker.id = 0
-    marker.type = Marker.LINE_LIST
-    marker.action = Marker.ADD
-    marker.pose.orientation.w = 1.0
-    marker.scale.x = width
-    marker.color = ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0)
-    ends = nodes[np.asarray(edges, dtype=np.int64).ravel()]
-    marker.points = [Point(x=float(x), y=float(y), z=0.02) for x, y in ends]
-    b = np.clip(np.repeat(np.asarray(belief, dtype=np.float64), 2), 0.0, 1.0)
-    marker.colors = [ColorRGBA(r=float(1.0 - v), g=float(v), b=0.0, a=0.9) for v in b]
-    out = MarkerArray()
-    out.markers = [marker]
-    return out
 
 
 def _finite(value):
