@@ -67,7 +67,7 @@ sim_node:
     allow_unknown: false     # unknown cells are walls (warehouse shelves are unknown)
     start_pose: [-2.0, -0.5, 0.0]   # [m, m, rad]; also where the reset service puts it
     real_time_factor: 0.0    # 0 = as fast as possible ...
-    max_real_time_factor: 5.0  # ... but at most 5x wall time, so the stack keeps up on 2 cores
+    max_real_time_factor: 3.0  # ... but at most 3x wall time, so the stack keeps up on 2 cores
     physics_rate: 100.0      # [Hz sim]
     odom_rate: 50.0          # [Hz sim]
     scan_rate: 10.0          # [Hz sim]
