@@ -219,12 +219,12 @@ def ros_latency(name, n_nodes, n_goals):
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
     from nav_msgs.msg import Odometry, Path as PathMsg
-    from rclpy.executors import MultiThreadedExecutor
     from visualization_msgs.msg import MarkerArray
 
     from mdp_planner.nodes.conversions import grid_to_msg, roadmap_to_markers
     from mdp_planner.nodes.planner_node import PlannerNode
     from mdp_planner.nodes.qos import LATCHED, RELIABLE
+    from mdp_planner.nodes.spin import IsolatedExecutors
 
     grid = OccupancyGrid.from_yaml(str(MAPS / f'{name}.yaml'))
     rm = build_prm(grid, n_nodes, k=K, robot_radius=RADIUS, seed=SEED)
@@ -249,11 +249,8 @@ def ros_latency(name, n_nodes, n_goals):
     rm_pub = io.create_publisher(MarkerArray, 'roadmap', LATCHED)
     odom_pub = io.create_publisher(Odometry, 'odom', RELIABLE)
     goal_pub = io.create_publisher(PoseStamped, 'goal_pose', RELIABLE)
-    ex = MultiThreadedExecutor(num_threads=4)
-    ex.add_node(planner)
-    ex.add_node(io)
-    spinner = threading.Thread(target=ex.spin, daemon=True)
-    spinner.start()
+    executors = IsolatedExecutors([planner, io])  # as the stack runs them in one process
+    executors.start()
     try:
         deadline = time.monotonic() + 30
         while (goal_pub.get_subscription_count() == 0 or odom_pub.get_subscription_count() == 0
@@ -288,10 +285,7 @@ def ros_latency(name, n_nodes, n_goals):
             lat.append(dt)
             empty += poses == 0
     finally:
-        ex.shutdown()
-        planner.destroy_node()
-        io.destroy_node()
-        spinner.join(timeout=5)
+        executors.shutdown()
     lat = np.array(lat) * 1e3
     ok = np.isfinite(lat)
     return dict(map=name, roadmap_nodes=rm.n_nodes, goals=len(lat), answered=int(ok.sum()),

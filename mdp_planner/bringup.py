@@ -1,7 +1,7 @@
 """stack: run the whole mdp_planner stack, drive one goal, print a summary.
 
 All five nodes (map, planner, decision, controller, sim) start from one parameter file,
-either in this process on a MultiThreadedExecutor or each in its own process
+either in this process (one executor thread per node) or each in its own process
 (``--processes``, talking over DDS exactly as on separate machines). Everything runs on
 sim time from sim_node's ``clock``, so a drive of minutes takes seconds. Exit status 0
 only when the robot reached the goal.
@@ -135,9 +135,9 @@ def make_nodes(names, overrides) -> list:
 def run(args) -> RunRecord:
     """Start the stack, drive to the goal, return the record."""
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
     from rclpy.parameter import Parameter
 
+    from mdp_planner.nodes.spin import IsolatedExecutors
     from mdp_planner.nodes.stack_monitor import StackMonitor
 
     map_path = str(Path(args.map).resolve()) if args.map else str(package_paths.default_map())
@@ -152,14 +152,16 @@ def run(args) -> RunRecord:
                                   demo_blocker=args.demo_blocker,
                                   parameter_overrides=[Parameter('use_sim_time', value=True)]))
     monitor = nodes[-1] if not args.serve else None
-    executor = MultiThreadedExecutor(num_threads=max(4, 2 * len(nodes)))
-    for node in nodes:
-        executor.add_node(node)
+    executors = IsolatedExecutors(nodes)
+    executors.start()
     wall0 = time.monotonic()
     last_print = 0.0
     try:
         while time.monotonic() - wall0 < args.timeout and not (monitor and monitor.done.is_set()):
-            executor.spin_once(timeout_sec=0.05)
+            if monitor:
+                monitor.done.wait(0.05)
+            else:
+                time.sleep(0.05)
             if monitor and not args.quiet and time.monotonic() - last_print > 0.5:
                 last_print = time.monotonic()
                 print('\r' + monitor.progress_line().ljust(79), end='', flush=True)
@@ -169,17 +171,14 @@ def run(args) -> RunRecord:
         # Let the controller bring the robot to rest and the last messages land.
         settle = time.monotonic()
         while monitor and monitor.done.is_set() and time.monotonic() - settle < 1.0:
-            executor.spin_once(timeout_sec=0.05)
+            time.sleep(0.05)
     except KeyboardInterrupt:
         record.events.append('interrupted')
     finally:
         record.wall_time = time.monotonic() - wall0
         if monitor and not args.quiet:
             print('\r' + monitor.progress_line().ljust(79))
-        for node in nodes:
-            executor.remove_node(node)
-            node.destroy_node()
-        executor.shutdown(timeout_sec=1.0)
+        executors.shutdown()
         for proc in procs:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGINT)

@@ -36,9 +36,14 @@ def ros():
 
 @pytest.fixture
 def executor(ros):
-    """A fresh multi-threaded executor; nodes added to it are destroyed afterwards."""
-    from rclpy.executors import MultiThreadedExecutor
-    ex = MultiThreadedExecutor(num_threads=4)
+    """A fresh single-threaded executor; nodes added to it are destroyed afterwards.
+
+    Single-threaded on purpose: rclpy's MultiThreadedExecutor keeps a Python thread busy
+    handing callbacks to its pool, and that thread starves sim_node's stepping thread of
+    the interpreter (the sim fell to a tenth of its pace on 2 cores).
+    """
+    from rclpy.executors import SingleThreadedExecutor
+    ex = SingleThreadedExecutor()
     yield ex
     for node in list(ex.get_nodes()):
         ex.remove_node(node)

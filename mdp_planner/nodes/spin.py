@@ -1,7 +1,20 @@
-"""Running one node as a process: the ``main`` every node executable shares."""
+"""Spinning nodes: the ``main`` every node executable shares, and nodes side by side.
+
+Several nodes in one process each get a single-threaded executor on a thread of their
+own (as ``component_container_isolated`` does). rclpy's MultiThreadedExecutor is the
+obvious choice but a poor one here: its dispatching thread stays busy in Python and
+starves the other threads of the interpreter, and sim_node's stepping thread fell to a
+tenth of its pace on 2 cores. An idle SingleThreadedExecutor waits in rcl with the
+interpreter released, and a slow callback (a plan, a value iteration) delays only its
+own node.
+"""
+
+from __future__ import annotations
+
+import threading
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 
 def spin_node(node_class, args=None):
@@ -15,3 +28,37 @@ def spin_node(node_class, args=None):
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+class IsolatedExecutors:
+    """One SingleThreadedExecutor per node, each spinning on its own daemon thread."""
+
+    def __init__(self, nodes):
+        self._spinners = []
+        for node in nodes:
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            thread = threading.Thread(target=self._spin, args=(executor,),
+                                      name=f'spin-{node.get_name()}', daemon=True)
+            self._spinners.append((node, executor, thread))
+
+    @staticmethod
+    def _spin(executor):
+        try:
+            executor.spin()
+        except (ExternalShutdownException, rclpy.executors.ShutdownException):
+            pass
+
+    def start(self):
+        """Start spinning every node."""
+        for _, _, thread in self._spinners:
+            thread.start()
+
+    def shutdown(self, timeout: float = 2.0):
+        """Stop the executors, join their threads [s each at most], destroy the nodes."""
+        for _, executor, _ in self._spinners:
+            executor.shutdown(timeout_sec=timeout)
+        for node, executor, thread in self._spinners:
+            thread.join(timeout=timeout)
+            executor.remove_node(node)
+            node.destroy_node()
