@@ -7,7 +7,7 @@
   one process per node (sum of VmRSS).
 - Startup: wall time from starting the stack to the first ``plan`` on warehouse.
 
-Prints a table and writes benchmarks/results/stack.json.
+Prints a table and writes benchmarks/results/stack.json (stack_quick.json with --quick).
 """
 
 import argparse
@@ -176,7 +176,7 @@ def main():
               f"{fp['one process per node']:.0f} MB |",
               f"| startup to first plan (wall) | {results['startup_to_first_plan_s']:.2f} s |"]
     print('\n'.join(lines))
-    out = ROOT / 'benchmarks' / 'results' / 'stack.json'
+    out = ROOT / 'benchmarks' / 'results' / ('stack_quick.json' if args.quick else 'stack.json')
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=1))
 

@@ -57,6 +57,9 @@ controller_node:
     max_linear_speed: 0.22   # [m/s]
     max_angular_speed: 2.84  # [rad/s]
     safety_distance: 0.2     # [m] a scan reading this close ahead stops forward motion
+    rotate_to_heading_angle: 0.4  # [rad] pure pursuit turns on the spot above this bearing
+    recovery_lookahead: 0.25 # [m] after a safety stop: back off, then track the path closely
+    recovery_distance: 1.0   # [m] ... for this much of the path
     control_rate: 10.0       # [Hz] cmd_vel rate (node clock: sim time with use_sim_time)
     odom_timeout: 0.5        # [s] stop when odometry goes silent
     scan_timeout: 1.0        # [s] the TD3 controller stops when scans go silent

@@ -184,11 +184,32 @@ def test_safety_distance_stops_forward_motion(ros, executor):
     probe.send_route([[0.0, 0.0], [3.0, 0.0]])
     assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds and probe.cmds[-1].linear.x > 0)
     close = np.full(360, np.inf)
-    close[355:] = close[:5] = 0.25  # a wall 0.25 m straight ahead
-    assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds[-1].linear.x == 0.0, scan=close)
+    close[355:] = close[:5] = 0.25  # a wall 0.25 m straight ahead: it backs off slowly
+    assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds[-1].linear.x < 0.0, scan=close)
+    assert probe.cmds[-1].linear.x >= -0.1 * ctrl.params['max_linear_speed'] * 3
+    assert ctrl._careful_until > 0.0, 'the path ahead is tracked on the short lookahead'
+    boxed = close.copy()
+    boxed[175:185] = 0.25  # and one behind: it stays where it is
+    assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds[-1].linear.x == 0.0, scan=boxed)
     behind = np.full(360, np.inf)
     behind[175:185] = 0.2  # close behind does not matter when driving forward
     assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds[-1].linear.x > 0, scan=behind)
+
+
+def test_recovers_from_a_safety_stop_beside_a_doorway(ros, executor):
+    """Nose against a door jamb, the path through the door: back off, thread through."""
+    ctrl = make_controller(executor, sim_time=False, controller_type='pure_pursuit')
+    probe = Probe(executor)
+    probe.send_route([[-1.0, 0.15], [3.0, 0.15]])  # the path runs 0.15 m to the left
+    jamb = np.full(360, np.inf)
+    jamb[0:10] = 0.18  # the jamb straight ahead, a little to the left
+    assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds and probe.cmds[-1].linear.x < 0,
+                scan=jamb)
+    assert probe.cmds[-1].angular.z > 0.0, 'turns toward the path while backing off'
+    assert ctrl._careful_until > ctrl._tracker.progress
+    # Clear of the jamb: the short-lookahead pursuit turns onto the path, not at the jamb.
+    assert feed(probe, (-0.05, 0.0, 0.0), lambda: probe.cmds[-1].linear.x >= 0.0)
+    assert probe.cmds[-1].linear.x == 0.0 and probe.cmds[-1].angular.z > 0.0
 
 
 def test_missing_or_corrupt_model_falls_back_to_pure_pursuit(ros, executor, tmp_path, capfd):
@@ -205,14 +226,10 @@ def test_missing_or_corrupt_model_falls_back_to_pure_pursuit(ros, executor, tmp_
     assert ctrl.active == 'td3', 'the shipped model loads'
     assert not ctrl.set_parameters([Parameter('controller_type', value='mpc')])[0].successful
     assert not ctrl.set_parameters([Parameter('goal_tolerance', value=-1.0)])[0].successful
-    # The actor is fast: observation from a 360-beam scan, actor, command, all < 1 ms.
+    # The actor on a 360-beam scan gives a command within the limits (its speed: benchmarks).
     from sensor_msgs.msg import LaserScan
     scan = LaserScan(angle_min=0.0, angle_increment=2 * math.pi / 360, range_min=0.12,
                      range_max=3.5, ranges=list(np.linspace(0.5, 3.0, 360)))
     ctrl._scan, ctrl._vel = scan, (0.1, 0.2)
     v, omega = ctrl._td3_command((0.5, 0.1))
     assert 0.0 <= v <= 0.22 and abs(omega) <= 2.84
-    t0 = time.perf_counter()
-    for _ in range(200):
-        ctrl._td3_command((0.5, 0.1))
-    assert (time.perf_counter() - t0) / 200 < 1e-3

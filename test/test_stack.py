@@ -138,6 +138,23 @@ def test_drive_through_rooms_and_doors(executor, tmp_path):
     check_arrival(record, code, out)
 
 
+@pytest.mark.parametrize('turn', ['rotate_to_heading', 'wide_arc_then_recovery'])
+def test_start_facing_away_from_a_doorway(executor, tmp_path, turn):
+    """The path leaves through a door at 70 deg off the start heading, the jamb 0.35 m away.
+
+    With the stack's rotate_to_heading_angle the robot turns first; allowed to arc from
+    1 rad off the heading, it comes within the jamb's safety distance and has to back off
+    and thread through (before the recovery existed it waited there for ever).
+    """
+    grid = rooms_and_doors(rows=3, cols=3, seed=0)
+    map_path = grid.to_yaml(str(tmp_path / 'office.yaml'))
+    extra = [] if turn == 'rotate_to_heading' else [
+        '-p', 'controller_node:rotate_to_heading_angle:=1.0']
+    record, plans, code, out = drive(executor, tmp_path, map_path, (9.375, 9.475, 0.67),
+                                     (8.925, 13.575, 1.442), *extra)
+    check_arrival(record, code, out)
+
+
 def test_blocked_corridor_reroutes(executor, tmp_path):
     record, plans, code, out = drive(executor, tmp_path, DEFAULT_MAP, (-2.0, -0.5, 0.0),
                                      (1.9, 0.5, 0.0), '--demo-blocker')

@@ -14,8 +14,13 @@ the robot on the path and publishes ``cmd_vel`` (geometry_msgs/Twist):
 
 Velocities are clipped to ``max_linear_speed`` / ``max_angular_speed``; a scan reading
 closer than ``safety_distance`` in the direction of travel stops forward motion. The
-robot stops (one zero Twist, then silence) at the goal (within ``goal_tolerance``), on
-an empty path, when odometry is silent for ``odom_timeout`` s or is not finite.
+robot then recovers instead of waiting in front of the obstacle for ever: it backs off
+slowly (while nothing is that close behind it) and turns toward the path, and the next
+``recovery_distance`` metres of the path are tracked by pure pursuit on a short
+lookahead, so it threads back onto the path (a doorway it clipped, a corner it cut)
+instead of steering into the same obstacle again. The robot stops (one zero Twist, then
+silence) at the goal (within ``goal_tolerance``), on an empty path, when odometry is
+silent for ``odom_timeout`` s or is not finite.
 """
 
 from __future__ import annotations
@@ -32,7 +37,8 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import LaserScan
 
-from mdp_planner.core.pure_pursuit import PathTracker, PurePursuit, to_robot_frame
+from mdp_planner.core.pure_pursuit import (PathTracker, PurePursuit, pure_pursuit_command,
+                                           to_robot_frame)
 from mdp_planner.core.td3 import TD3, ModelLoadError
 from mdp_planner.nodes.conversions import msg_to_points, pose_xy_yaw
 from mdp_planner.nodes.parameters import Param, ParameterSet
@@ -46,6 +52,8 @@ SHIPPED_MODEL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__f
 DEFAULT_OBS = dict(n_sectors=24, max_target_distance=5.0, lookahead=0.6, max_linear=0.22,
                    max_angular=2.84, range_max=3.5)
 TRAVEL_CONE = math.radians(35.0)  # [rad] half-angle of the "direction of travel" for safety
+RECOVERY_SPEED = 0.25        # backing-off speed as a fraction of max_linear_speed
+RECOVERY_TURN_GAIN = 1.5     # [1/s] turn rate per radian of bearing to the path, backing off
 WATCHDOG_PERIOD = 0.25       # [s wall] how often the wall-clock watchdog looks
 WATCHDOG_MIN_SILENCE = 1.0   # [s wall] odometry silence that always stops the robot
 
@@ -72,6 +80,13 @@ class ControllerNode(Node):
             Param('safety_distance', 0.2, 'A scan reading closer than this [m] within '
                   f'{math.degrees(TRAVEL_CONE):.0f} deg of the direction of travel stops '
                   'forward motion (0 disables)', low=0.0, high=5.0),
+            Param('rotate_to_heading_angle', 0.4, 'Pure pursuit turns on the spot while the '
+                  'lookahead point is further off the heading than this [rad] (an arc from a '
+                  'larger bearing swings wide of the path)', low=0.05, high=math.pi),
+            Param('recovery_lookahead', 0.25, 'Lookahead [m] of the pure pursuit that tracks '
+                  'the path after a safety stop', low=0.05, high=5.0),
+            Param('recovery_distance', 1.0, 'Path length [m] tracked with the short lookahead '
+                  'after a safety stop', low=0.0, high=100.0),
             Param('control_rate', 10.0, 'cmd_vel messages per second [Hz] (node clock)',
                   low=0.5, high=200.0),
             Param('odom_timeout', 0.5, 'Stop when no odometry came for this long [s]',
@@ -97,6 +112,7 @@ class ControllerNode(Node):
         self._pursuit = self._make_pursuit()
         self._stopped = True  # the last published command was zero (or none yet)
         self._arrived = False
+        self._careful_until = 0.0  # path arc length [m] up to which recovery tracking holds
         self.last_step_s = 0.0  # wall time of the last control step [s]
         self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', RELIABLE)
         self.create_subscription(Path, 'route', self.route_callback, RELIABLE)
@@ -112,7 +128,7 @@ class ControllerNode(Node):
     def _make_pursuit(self) -> PurePursuit:
         p = self.params
         pp = PurePursuit(p['lookahead'], p['max_linear_speed'], p['max_angular_speed'],
-                         p['goal_tolerance'])
+                         p['goal_tolerance'], rotate_angle=p['rotate_to_heading_angle'])
         if self._tracker is not None:
             pp.tracker = self._tracker
         return pp
@@ -145,7 +161,8 @@ class ControllerNode(Node):
     def _on_params_changed(self, names: set):
         if names & {'controller_type', 'model_path'}:
             self._load_controller()
-        if names & {'lookahead', 'max_linear_speed', 'max_angular_speed', 'goal_tolerance'}:
+        if names & {'lookahead', 'max_linear_speed', 'max_angular_speed', 'goal_tolerance',
+                    'rotate_to_heading_angle'}:
             self._pursuit = self._make_pursuit()
         if 'control_rate' in names:
             self.destroy_timer(self._timer)
@@ -174,6 +191,7 @@ class ControllerNode(Node):
             self._stop()
             return
         self._tracker = PathTracker(points)
+        self._careful_until = 0.0
         self._pursuit.set_path(points)
         self._pursuit.tracker = self._tracker
         self.get_logger().info(f'following a {source} of {len(points)} poses, '
@@ -241,15 +259,28 @@ class ControllerNode(Node):
         action, _ = self.model.predict(obs, deterministic=True)
         return action_to_command(action, c['max_linear'], c['max_angular'])
 
-    def _blocked_ahead(self, v: float) -> bool:
-        """A reading closer than safety_distance within the travel cone (forward motion)."""
+    def _obstacle_within(self, direction: float) -> bool:
+        """A reading closer than safety_distance within the travel cone around ``direction``.
+
+        ``direction`` [rad] is in the robot frame: 0 forward, pi backward.
+        """
         d = self.params['safety_distance']
-        if d <= 0.0 or v <= 0.0 or self._scan is None:
+        if d <= 0.0 or self._scan is None:
             return False
         ranges, angles = self._scan_arrays()
-        rel = np.angle(np.exp(1j * angles))
+        rel = np.angle(np.exp(1j * (angles - direction)))
         valid = np.isfinite(ranges) & (ranges >= self._scan.range_min)
         return bool(np.any(valid & (np.abs(rel) <= TRAVEL_CONE) & (ranges < d)))
+
+    def _recovery_command(self, pose):
+        """Back off (if the rear is clear) while turning toward the path close ahead."""
+        p = self.params
+        self._careful_until = self._tracker.progress + p['recovery_distance']
+        target = to_robot_frame(self._tracker.lookahead_point(pose[:2],
+                                                              p['recovery_lookahead']), pose)
+        bearing = math.atan2(target[1], target[0])
+        v = 0.0 if self._obstacle_within(math.pi) else -RECOVERY_SPEED * p['max_linear_speed']
+        return v, RECOVERY_TURN_GAIN * bearing
 
     def watchdog_callback(self):
         """Stop on silent odometry measured on the wall clock (sim time may have stopped)."""
@@ -280,22 +311,28 @@ class ControllerNode(Node):
             self._arrived = True
             self.get_logger().info('goal reached')
             return self._stop()
-        if self.active == 'td3':
-            if self._scan is None or now - self._scan_time > self.params['scan_timeout']:
+        p = self.params
+        careful = self._tracker.progress < self._careful_until
+        if self.active == 'td3' and not careful:
+            if self._scan is None or now - self._scan_time > p['scan_timeout']:
                 if not self._stopped:
                     self.get_logger().warning('no recent scan for the TD3 controller: stopping')
                 return self._stop()
-            target = self._tracker.lookahead_point(pose[:2], self.params['lookahead'])
+            target = self._tracker.lookahead_point(pose[:2], p['lookahead'])
             v, omega = self._td3_command(to_robot_frame(target, pose))
+        elif careful:
+            target = self._tracker.lookahead_point(pose[:2], p['recovery_lookahead'])
+            v, omega = pure_pursuit_command(to_robot_frame(target, pose), p['max_linear_speed'],
+                                            p['max_angular_speed'],
+                                            p['rotate_to_heading_angle'])
         else:
             v, omega = self._pursuit.command(pose)
-        v = min(max(v, -self.params['max_linear_speed']), self.params['max_linear_speed'])
-        omega = min(max(omega, -self.params['max_angular_speed']),
-                    self.params['max_angular_speed'])
-        if self._blocked_ahead(v):
-            self.get_logger().warning('obstacle within safety_distance ahead: no forward motion',
-                                      throttle_duration_sec=2.0)
-            v = 0.0
+        if v > 0.0 and self._obstacle_within(0.0):
+            self.get_logger().warning('obstacle within safety_distance ahead: no forward '
+                                      'motion, backing off', throttle_duration_sec=2.0)
+            v, omega = self._recovery_command(pose)
+        v = min(max(v, -p['max_linear_speed']), p['max_linear_speed'])
+        omega = min(max(omega, -p['max_angular_speed']), p['max_angular_speed'])
         self._publish(v, omega)
         self.last_step_s = time.perf_counter() - t0
 
