@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import numpy as np
 from geometry_msgs.msg import Twist
@@ -39,12 +39,14 @@ from sensor_msgs.msg import LaserScan
 
 from mdp_planner.core.pure_pursuit import (PathTracker, PurePursuit, pure_pursuit_command,
                                            to_robot_frame)
-from mdp_planner.core.td3 import TD3, ModelLoadError
 from mdp_planner.nodes.conversions import msg_to_points, pose_xy_yaw
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
 from mdp_planner.nodes.spin import spin_node
 from mdp_planner.sim.nav_env import SectorBinner, action_to_command, build_observation
+
+if TYPE_CHECKING:
+    from mdp_planner.core.td3 import TD3
 
 SHIPPED_MODEL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                              'models', 'local_controller_td3.pt')
@@ -139,6 +141,9 @@ class ControllerNode(Node):
         if self.params['controller_type'] != 'td3':
             self.get_logger().info('controller: pure pursuit')
             return
+        # torch is imported here, not at the top: a pure-pursuit stack starts ~2 s sooner
+        # and ~200 MB lighter without it.
+        from mdp_planner.core.td3 import TD3, ModelLoadError
         path = self.params['model_path'].strip() or SHIPPED_MODEL
         try:
             model = TD3.load(path)
