@@ -12,7 +12,9 @@ stable-baselines3 (``TD3(env, ...)``, ``learn``, ``predict``, ``save``, ``TD3.lo
 that swapping in SB3 for a comparison is one line. Speed on a CPU comes from a fused twin
 critic (both critics in one module; (in, out) weight layout, plain GEMMs), the replay
 buffer's numpy arrays shared with torch without copies, fused Adam and a single
-``_foreach_lerp_`` for the Polyak update, and no critic weight gradients in the actor step.
+``_foreach_lerp_`` for the Polyak update, no critic weight gradients in the actor step,
+and a hand-written backward pass into preallocated buffers instead of autograd (the same
+kernels, so the same numbers, without the graph; :class:`MLP`).
 
 Actions are kept in [-1, 1] inside the agent (actor, noise, replay buffer) and scaled to
 the environment's Box bounds only when they are sent to the environment.
@@ -132,17 +134,30 @@ class Dense(nn.Module):
         return torch.addmm(self.bias, x, self.weight)
 
 
+def _relu_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """dL/dz from dL/dy for y = relu(z), in place in ``grad`` (autograd's own kernel)."""
+    return torch.ops.aten.threshold_backward.grad_input(grad, out, 0, grad_input=grad)
+
+
 class MLP(nn.Module):
     """Dense layers of ``sizes`` with ReLU between them (no activation after the last).
 
     ``forward(x, detach=True)`` treats the weights as constants: gradients flow to the
     input only, which is all the actor update needs from the critic.
+
+    :meth:`train_forward` and :meth:`train_backward` are the same network for the update
+    step, without autograd: the backward pass is written out (dW = x^T g, db = sum g,
+    dx = g W^T, ReLU mask), activations and gradients go to buffers allocated once per
+    batch size, weight gradients straight into ``.grad``. They call the kernels autograd
+    calls, in the same layouts, so an update is bitwise the one autograd computes, with
+    no graph to build and no tensors to allocate.
     """
 
     def __init__(self, sizes: Sequence[int]):
         super().__init__()
         self.layers = nn.ModuleList(Dense(sizes[i], sizes[i + 1])
                                     for i in range(len(sizes) - 1))
+        self._scratch = {}  # (batch rows, device) -> (layer outputs, input gradients)
 
     def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
         last = len(self.layers) - 1
@@ -151,6 +166,53 @@ class MLP(nn.Module):
             if i < last:
                 x = torch.relu_(x)  # in place: the matmul's backward needs its inputs only
         return x
+
+    def _scratch_for(self, n: int):
+        key = (n, self.layers[0].weight.device)
+        if key not in self._scratch:
+            w = [layer.weight for layer in self.layers]
+            self._scratch[key] = ([x.new_empty(n, x.shape[1]) for x in w],
+                                  [x.new_empty(n, x.shape[0]) for x in w])
+        return self._scratch[key]
+
+    def train_forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Forward pass (call under no_grad) keeping every layer's output for the backward.
+
+        Returns the last layer's output buffer; it is overwritten by the next call.
+        """
+        outs, _ = self._scratch_for(x.shape[0])
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            torch.addmm(layer.bias, x, layer.weight, out=outs[i])
+            if i < last:
+                outs[i].relu_()
+            x = outs[i]
+        return x
+
+    def train_backward(self, x: torch.Tensor, grad: torch.Tensor, weight_grads: bool = True,
+                       input_grad: bool = False) -> Optional[torch.Tensor]:
+        """Backpropagate ``grad`` = dL/d(output) of the last :meth:`train_forward` on ``x``.
+
+        Writes dL/dW and dL/db into the layers' ``.grad`` unless ``weight_grads`` is
+        False (the weights are constants, as the critic is in the actor step); returns
+        dL/dx when ``input_grad``.
+        """
+        outs, grads_in = self._scratch_for(x.shape[0])
+        for i in range(len(self.layers) - 1, -1, -1):
+            layer = self.layers[i]
+            layer_in = outs[i - 1] if i else x
+            if weight_grads:
+                if layer.weight.grad is None:
+                    layer.weight.grad = torch.empty_like(layer.weight)
+                    layer.bias.grad = torch.empty_like(layer.bias)
+                torch.mm(layer_in.t(), grad, out=layer.weight.grad)
+                torch.sum(grad, 0, out=layer.bias.grad)
+            if i == 0 and not input_grad:
+                return None
+            grad = torch.mm(grad, layer.weight.t(), out=grads_in[i])
+            if i:
+                grad = _relu_backward(grad, layer_in)
+        return grad
 
 
 class Actor(nn.Module):
@@ -162,6 +224,15 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.net(obs))
+
+    def train_forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """mu(s) without autograd, kept for :meth:`train_backward` (see :class:`MLP`)."""
+        return self.net.train_forward(obs).tanh_()
+
+    def train_backward(self, obs: torch.Tensor, grad: torch.Tensor):
+        """Actor weight gradients from dL/d(action) ``grad`` (tanh' = 1 - mu^2)."""
+        mu = self.net._scratch_for(obs.shape[0])[0][-1]
+        self.net.train_backward(obs, torch.ops.aten.tanh_backward(grad, mu))
 
 
 class TwinCritic(nn.Module):
@@ -364,28 +435,40 @@ class TD3:
             return rew + self.gamma * (1.0 - term) * torch.minimum(next_q1, next_q2)
 
     def _train_step(self):
-        """One TD3 update from a replay batch (the three tricks are commented inline)."""
+        """One TD3 update from a replay batch (the three tricks are commented inline).
+
+        The losses are differentiated by hand (:meth:`MLP.train_backward`); the gradients
+        and the update are exactly those of ``loss.backward()`` and Adam.
+        """
         obs, act, rew, next_obs, term = self.replay_buffer.sample(self.batch_size, self.rng)
         if self.device.type != 'cpu':
             obs, act, rew, next_obs, term = (t.to(self.device, non_blocking=True)
                                              for t in (obs, act, rew, next_obs, term))
-        # Clipped double Q with target policy smoothing (target_q, target_actions).
-        target_q = self.target_q(rew, next_obs, term)
-        q1, q2 = self.critic(obs, act)
-        # Sum of the two critics' mean squared errors.
-        critic_loss = (q1 - target_q).square().mean() + (q2 - target_q).square().mean()
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_optimizer.step()
-        self.n_updates += 1
+        n = obs.shape[0]
+        with torch.no_grad():
+            # Clipped double Q with target policy smoothing (target_q, target_actions).
+            target_q = self.target_q(rew, next_obs, term)
+            # Critic loss: sum of the two critics' mean squared errors,
+            # sum_k mean((Q_k - y)^2); its gradient w.r.t. Q_k is 2 (Q_k - y) / n.
+            x = torch.cat([obs, act], dim=1)
+            for q_net in self.critic.q_nets:
+                q = q_net.train_forward(x)
+                q_net.train_backward(x, (q - target_q).mul_(2.0 / n))
+            self.critic_optimizer.step()
+            self.n_updates += 1
 
-        # Delayed policy update: actor and targets move once per policy_delay critic steps.
-        if self.n_updates % self.policy_delay == 0:
-            actor_loss = -self.critic.q1(obs, self.actor(obs), detach=True).mean()
-            self.actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            self.actor_optimizer.step()
-            with torch.no_grad():
+            # Delayed policy update: actor and targets move once per policy_delay critic steps.
+            if self.n_updates % self.policy_delay == 0:
+                # Actor loss -mean(Q1(s, mu(s))), gradient -1/n w.r.t. Q1. It flows through
+                # Q1 to the action only (the critic's weights are constants here).
+                mu = self.actor.train_forward(obs)
+                x = torch.cat([obs, mu], dim=1)
+                q1 = self.critic.q_nets[0]
+                q = q1.train_forward(x)
+                grad_x = q1.train_backward(x, torch.full_like(q, -1.0 / n),
+                                           weight_grads=False, input_grad=True)
+                self.actor.train_backward(obs, grad_x[:, self.obs_dim:])
+                self.actor_optimizer.step()
                 # Polyak averaging: target <- (1 - tau) target + tau online, one fused call.
                 torch._foreach_lerp_(self._target, self._online, self.tau)
 
