@@ -2,7 +2,8 @@
 
 Each benchmark prints its table on stdout (progress bars go to stderr) and writes JSON
 under benchmarks/results/. The README section between the two markers below is
-rewritten with each command and the table it printed. ``--quick`` passes ``--quick``
+rewritten with each command and the table it printed (benchmarks not run keep their
+subsection). ``--quick`` passes ``--quick``
 to every benchmark (a smaller configuration, minutes instead of an hour).
 """
 
@@ -37,21 +38,36 @@ def main():
     unknown = set(args.names) - set(BENCHMARKS)
     if unknown:
         p.error(f'unknown benchmarks {sorted(unknown)}; choose from {BENCHMARKS}')
-    sections = []
+    readme = ROOT / 'README.md'
+    text = readme.read_text()
+    if START not in text or END not in text:
+        p.error(f'README.md lacks the {START} ... {END} markers')
+    head, rest = text.split(START, 1)
+    old_body, tail = rest.split(END, 1)
+    sections = split_sections(old_body)
     for name in args.names or BENCHMARKS:
         print(f'== benchmarks/{name}.py', flush=True)
         cmd, out, secs = run(name, args.quick)
         print(out, flush=True)
-        sections.append(f'### {name}\n\n`{cmd}` ({secs:.0f} s on this machine)\n\n'
-                        f'```\n{out.strip()}\n```\n')
-    readme = ROOT / 'README.md'
-    text = readme.read_text()
-    if START in text and END in text:
-        head, rest = text.split(START, 1)
-        _, tail = rest.split(END, 1)
-        body = '\n'.join(sections)
-        readme.write_text(f'{head}{START}\n{body}\n{END}{tail}')
-        print('README.md benchmark section updated')
+        sections[name] = (f'### {name}\n\n`{cmd}` ({secs:.0f} s on this machine)\n\n'
+                          f'```\n{out.strip()}\n```\n')
+    # Benchmarks not run this time keep their section as it was.
+    order = BENCHMARKS + [n for n in sections if n not in BENCHMARKS]
+    body = '\n'.join(sections[n].rstrip('\n') + '\n' for n in order if n in sections)
+    readme.write_text(f'{head}{START}\n{body}\n{END}{tail}')
+    print('README.md benchmark section updated')
+
+
+def split_sections(body: str) -> dict:
+    """``{name: text}`` of the ``### name`` subsections of the README benchmark section."""
+    sections, name = {}, None
+    for line in body.splitlines(keepends=True):
+        if line.startswith('### '):
+            name = line[4:].strip()
+            sections[name] = ''
+        if name is not None:
+            sections[name] += line
+    return sections
 
 
 if __name__ == '__main__':
