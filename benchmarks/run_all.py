@@ -3,8 +3,8 @@
 Each benchmark prints its table on stdout (progress bars go to stderr) and writes JSON
 under benchmarks/results/. The README section between the two markers below is
 rewritten with each command and the table it printed (benchmarks not run keep their
-subsection). ``--quick`` passes ``--quick``
-to every benchmark (a smaller configuration, minutes instead of an hour).
+subsection). ``--quick`` passes ``--quick`` to every benchmark (a smaller
+configuration, minutes instead of an hour).
 """
 
 import argparse
