@@ -234,7 +234,7 @@ def run_throughput(args) -> dict:
         done += n
     bar.close()
     out = {'steps_each': measured, 'window': window, 'learning_starts': starts,
-           'torch_threads': torch.get_num_threads(),
+           'torch_threads': torch.get_num_threads(), 'ours_flush_denormal': ours.flush_denormal,
            'ours_steps_per_s_wall': measured / wall['ours'],
            'sb3_steps_per_s_wall': measured / wall['sb3'],
            'ours_steps_per_s_cpu': measured / cpu['ours'],

@@ -182,6 +182,43 @@ def test_actor_step_leaves_critic_gradients_alone():
     assert all(p.grad is not None for p in model.actor.parameters())
 
 
+def test_update_gradients_are_autograds():
+    """The hand-written backward pass of the update gives autograd's gradients, bit for bit."""
+    model = tiny()
+    fill(model)
+    obs, act, rew, nobs, term = model.replay_buffer.sample(32, np.random.default_rng(1))
+    target = model.target_q(rew, nobs, term)
+    q1, q2 = model.critic(obs, act)
+    ((q1 - target).square().mean() + (q2 - target).square().mean()).backward()
+    model.actor.zero_grad(set_to_none=True)
+    (-model.critic.q1(obs, model.actor(obs), detach=True).mean()).backward()
+    expected = [p.grad.clone() for p in (*model.critic.parameters(), *model.actor.parameters())]
+    with torch.no_grad():
+        x = torch.cat([obs, act], dim=1)
+        for q_net in model.critic.q_nets:
+            q = q_net.train_forward(x)
+            q_net.train_backward(x, (q - target).mul_(2.0 / 32))
+        x = torch.cat([obs, model.actor.train_forward(obs)], dim=1)
+        q = model.critic.q_nets[0].train_forward(x)
+        grad_x = model.critic.q_nets[0].train_backward(x, torch.full_like(q, -1.0 / 32),
+                                                       weight_grads=False, input_grad=True)
+        model.actor.train_backward(obs, grad_x[:, model.obs_dim:])
+    got = [p.grad for p in (*model.critic.parameters(), *model.actor.parameters())]
+    assert all(torch.equal(g, e) for g, e in zip(got, expected))
+
+
+def test_update_restores_the_subnormal_mode():
+    """flush_denormal applies inside the update only; the thread's mode is as it was."""
+    model = tiny()
+    fill(model)
+    model._train_step()
+    assert torch.tensor(1e-39).item() != 0.0
+    plain = tiny(flush_denormal=False)
+    fill(plain)
+    plain._train_step()
+    assert torch.allclose(flat(plain.critic), flat(model.critic))
+
+
 def test_replay_buffer_ring_and_sample():
     buf = ReplayBuffer(5, 2, 1)
     for i in range(7):
