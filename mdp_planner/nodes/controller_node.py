@@ -54,6 +54,8 @@ SHIPPED_MODEL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__f
 DEFAULT_OBS = dict(n_sectors=24, max_target_distance=5.0, lookahead=0.6, max_linear=0.22,
                    max_angular=2.84, range_max=3.5)
 TRAVEL_CONE = math.radians(35.0)  # [rad] half-angle of the "direction of travel" for safety
+BODY_MARGIN = 0.02           # [m] beyond the footprint: a reading this close is a contact
+LOOKAHEAD_PER_CLEARANCE = 1.5  # pure pursuit looks ahead at most this times the clearance
 RECOVERY_SPEED = 0.25        # backing-off speed as a fraction of max_linear_speed
 RECOVERY_TURN_GAIN = 1.5     # [1/s] turn rate per radian of bearing to the path, backing off
 WATCHDOG_PERIOD = 0.25       # [s wall] how often the wall-clock watchdog looks
@@ -82,6 +84,8 @@ class ControllerNode(Node):
             Param('safety_distance', 0.2, 'A scan reading closer than this [m] within '
                   f'{math.degrees(TRAVEL_CONE):.0f} deg of the direction of travel stops '
                   'forward motion (0 disables)', low=0.0, high=5.0),
+            Param('footprint_radius', 0.105, 'Radius of the robot body [m] (TurtleBot3 '
+                  'Burger: 0.105)', low=0.01, high=5.0),
             Param('rotate_to_heading_angle', 0.4, 'Pure pursuit turns on the spot while the '
                   'lookahead point is further off the heading than this [rad] (an arc from a '
                   'larger bearing swings wide of the path)', low=0.05, high=math.pi),
@@ -265,17 +269,42 @@ class ControllerNode(Node):
         return action_to_command(action, c['max_linear'], c['max_angular'])
 
     def _obstacle_within(self, direction: float) -> bool:
-        """A reading closer than safety_distance within the travel cone around ``direction``.
+        """Motion toward ``direction`` would soon touch something the scan sees.
 
-        ``direction`` [rad] is in the robot frame: 0 forward, pi backward.
+        ``direction`` [rad] is in the robot frame: 0 forward, pi backward. True for a
+        reading closer than safety_distance within the travel cone around it, or one
+        within ``footprint_radius`` + BODY_MARGIN anywhere in that half of the robot:
+        a wall grazing the side of the body, which the cone misses, stops a forward
+        step (and, in the simulator as on a real robot, the turn with it).
         """
         d = self.params['safety_distance']
         if d <= 0.0 or self._scan is None:
             return False
         ranges, angles = self._scan_arrays()
-        rel = np.angle(np.exp(1j * (angles - direction)))
+        rel = np.abs(np.angle(np.exp(1j * (angles - direction))))
         valid = np.isfinite(ranges) & (ranges >= self._scan.range_min)
-        return bool(np.any(valid & (np.abs(rel) <= TRAVEL_CONE) & (ranges < d)))
+        body = self.params['footprint_radius'] + BODY_MARGIN
+        return bool(np.any(valid & (((rel <= TRAVEL_CONE) & (ranges < d))
+                                    | ((rel < 0.5 * math.pi) & (ranges < body)))))
+
+    def _regulated_lookahead(self) -> float:
+        """Pure pursuit's lookahead [m], shortened near obstacles ahead.
+
+        Pure pursuit cuts a corner by a fraction of its lookahead; where the nearest
+        reading in the front half is close (a door jamb), a lookahead of
+        LOOKAHEAD_PER_CLEARANCE times that distance (at least ``recovery_lookahead``)
+        keeps the robot on the path, which the planner laid with the robot's margin.
+        """
+        p = self.params
+        if self._scan is None:
+            return p['lookahead']
+        ranges, angles = self._scan_arrays()
+        front = (np.abs(np.angle(np.exp(1j * angles))) < 0.5 * math.pi) & np.isfinite(ranges) \
+            & (ranges >= self._scan.range_min)
+        if not front.any():
+            return p['lookahead']
+        near = float(ranges[front].min())
+        return min(p['lookahead'], max(p['recovery_lookahead'], LOOKAHEAD_PER_CLEARANCE * near))
 
     def _recovery_command(self, pose):
         """Back off (if the rear is clear) while turning toward the path close ahead."""
@@ -331,6 +360,7 @@ class ControllerNode(Node):
                                             p['max_angular_speed'],
                                             p['rotate_to_heading_angle'])
         else:
+            self._pursuit.lookahead = self._regulated_lookahead()
             v, omega = self._pursuit.command(pose)
         if v > 0.0 and self._obstacle_within(0.0):
             self.get_logger().warning('obstacle within safety_distance ahead: no forward '
