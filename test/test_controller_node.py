@@ -200,16 +200,20 @@ def test_recovers_from_a_safety_stop_beside_a_doorway(ros, executor):
     """Nose against a door jamb, the path through the door: back off, thread through."""
     ctrl = make_controller(executor, sim_time=False, controller_type='pure_pursuit')
     probe = Probe(executor)
-    probe.send_route([[-1.0, 0.15], [3.0, 0.15]])  # the path runs 0.15 m to the left
+    probe.send_route([[-1.0, 0.05], [3.0, 0.05]])  # the path runs 5 cm to the left
     jamb = np.full(360, np.inf)
     jamb[0:10] = 0.18  # the jamb straight ahead, a little to the left
     assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds and probe.cmds[-1].linear.x < 0,
                 scan=jamb)
     assert probe.cmds[-1].angular.z > 0.0, 'turns toward the path while backing off'
     assert ctrl._careful_until > ctrl._tracker.progress
-    # Clear of the jamb: the short-lookahead pursuit turns onto the path, not at the jamb.
-    assert feed(probe, (-0.05, 0.0, 0.0), lambda: probe.cmds[-1].linear.x >= 0.0)
-    assert probe.cmds[-1].linear.x == 0.0 and probe.cmds[-1].angular.z > 0.0
+    # Clear of the jamb: on along the path, steering onto it.
+    assert feed(probe, (-0.05, 0.0, 0.0), lambda: probe.cmds[-1].linear.x > 0.0)
+    assert probe.cmds[-1].angular.z > 0.0
+    # A wall grazing the front of the body's side (outside the travel cone) is a stop too.
+    side = np.full(360, np.inf)
+    side[300:305] = 0.122  # 55-60 deg to the right, 2 cm from the body
+    assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds[-1].linear.x < 0.0, scan=side)
 
 
 def test_missing_or_corrupt_model_falls_back_to_pure_pursuit(ros, executor, tmp_path, capfd):
