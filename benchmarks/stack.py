@@ -115,13 +115,51 @@ def startup_to_first_plan(map_path, start, goal):
     return latency
 
 
+def table(results) -> str:
+    """Markdown tables of a results dict: drives per map, then footprint and startup."""
+    lines = ['| map | drives | success | collisions | driven time / (plan length / v_max): '
+             'median, mean, p90, share <= 1.4 | wall s per drive (median) |',
+             '|---|---|---|---|---|---|']
+    all_rows = []
+    for name, rows in results['drives'].items():
+        all_rows += rows
+        lines.append(f"| {name} | {len(rows)} | {np.mean([r['success'] for r in rows]):.0%} | "
+                     f"{sum(max(r['collisions'], 0) for r in rows)} | {ratios(rows)} | "
+                     f"{np.median([r['wall_s'] for r in rows]):.1f} |")
+    lines.append(f"| all | {len(all_rows)} | "
+                 f"{np.mean([r['success'] for r in all_rows]):.1%} | "
+                 f"{sum(max(r['collisions'], 0) for r in all_rows)} | {ratios(all_rows)} | |")
+    fp = results['footprint_mb']
+    lines += ['', '| whole stack on warehouse | value |', '|---|---|',
+              f"| resident memory, one process | {fp['one process']:.0f} MB |",
+              f"| resident memory, one process per node (sum) | "
+              f"{fp['one process per node']:.0f} MB |",
+              f"| startup to first plan (wall) | {results['startup_to_first_plan_s']:.2f} s |"]
+    return '\n'.join(lines)
+
+
+def ratios(rows) -> str:
+    """Median, mean, 90th percentile of the time ratio of successful drives, share <= 1.4."""
+    r = np.array([row['time_ratio'] for row in rows if row['success']])
+    if len(r) == 0:
+        return 'n/a'
+    return (f'{np.median(r):.2f}, {r.mean():.2f}, {np.percentile(r, 90):.2f}, '
+            f'{np.mean(r <= 1.4):.0%}')
+
+
 def main():
     """Run the benchmark and print its table."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--quick', action='store_true', help='3 drives per map')
     p.add_argument('--pairs', type=int, default=None, help='drives per map (default 25)')
     p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--report', action='store_true',
+                   help='print the table of the saved results (no drives)')
     args = p.parse_args()
+    out = ROOT / 'benchmarks' / 'results' / ('stack_quick.json' if args.quick else 'stack.json')
+    if args.report:
+        print(table(json.loads(out.read_text())))
+        return
     pairs = args.pairs or (3 if args.quick else 25)
     os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -156,27 +194,7 @@ def main():
     s, g = sample_start_goal(wgrid, 1, seed=args.seed, min_distance=5, max_distance=15)[0]
     results['startup_to_first_plan_s'] = startup_to_first_plan(wh, s, g)
 
-    lines = ['| map | drives | success | collisions | driven time / (plan length / v_max) '
-             '(median) | wall s per drive (median) |', '|---|---|---|---|---|---|']
-    all_rows = []
-    for name, rows in results['drives'].items():
-        all_rows += rows
-        ratios = [r['time_ratio'] for r in rows if r['success']]
-        lines.append(f"| {name} | {len(rows)} | {np.mean([r['success'] for r in rows]):.0%} | "
-                     f"{sum(max(r['collisions'], 0) for r in rows)} | "
-                     f"{np.median(ratios) if ratios else float('nan'):.2f} | "
-                     f"{np.median([r['wall_s'] for r in rows]):.1f} |")
-    lines.append(f"| all | {len(all_rows)} | "
-                 f"{np.mean([r['success'] for r in all_rows]):.1%} | "
-                 f"{sum(max(r['collisions'], 0) for r in all_rows)} | | |")
-    fp = results['footprint_mb']
-    lines += ['', '| whole stack on warehouse | value |', '|---|---|',
-              f"| resident memory, one process | {fp['one process']:.0f} MB |",
-              f"| resident memory, one process per node (sum) | "
-              f"{fp['one process per node']:.0f} MB |",
-              f"| startup to first plan (wall) | {results['startup_to_first_plan_s']:.2f} s |"]
-    print('\n'.join(lines))
-    out = ROOT / 'benchmarks' / 'results' / ('stack_quick.json' if args.quick else 'stack.json')
+    print(table(results))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=1))
 
