@@ -148,6 +148,8 @@ def test_empty_plan_empties_the_route(world):
     h = world
     h.publish_odom(0.0, 0.0, 0.0)
     assert h.spin_until(lambda: h.routes and len(h.routes[-1].poses) == len(PLAN))
+    # The 'none' status is sent once: hear the status stream before emptying the plan.
+    assert h.spin_until(lambda: h.status)
     h.plan_pub.publish(path_to_msg(np.zeros((0, 2)), 'map', h.stamp()))
     assert h.spin_until(lambda: len(h.routes[-1].poses) == 0)
     assert h.spin_until(lambda: h.status[-1]['following'] == 'none')
