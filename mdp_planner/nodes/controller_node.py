@@ -253,10 +253,21 @@ class ControllerNode(Node):
         if key != self._binner_key:
             angles = scan.angle_min + scan.angle_increment * np.arange(len(ranges))
             self._angles = angles
+            self._off_heading = np.abs(np.angle(np.exp(1j * angles)))  # [rad], 0..pi
             self._binner = SectorBinner(angles, self.obs_config['n_sectors'],
                                         self.obs_config['range_max'], scan.range_min)
             self._binner_key = key
         return ranges, self._angles
+
+    def _readings(self):
+        """Valid readings of the current scan: ``(ranges [m], angle off the heading [rad])``.
+
+        The angle is unsigned, 0 (straight ahead) to pi (straight behind); readings that
+        are not finite or are below range_min are left out.
+        """
+        ranges, _ = self._scan_arrays()
+        valid = np.isfinite(ranges) & (ranges >= self._scan.range_min)
+        return ranges[valid], self._off_heading[valid]
 
     def _td3_command(self, target_xy):
         ranges, angles = self._scan_arrays()
@@ -268,24 +279,22 @@ class ControllerNode(Node):
         action, _ = self.model.predict(obs, deterministic=True)
         return action_to_command(action, c['max_linear'], c['max_angular'])
 
-    def _obstacle_within(self, direction: float) -> bool:
-        """Motion toward ``direction`` would soon touch something the scan sees.
+    def _obstacle_within(self, backward: bool = False) -> bool:
+        """Motion forward (or ``backward``) would soon touch something the scan sees.
 
-        ``direction`` [rad] is in the robot frame: 0 forward, pi backward. True for a
-        reading closer than safety_distance within the travel cone around it, or one
-        within ``footprint_radius`` + BODY_MARGIN anywhere in that half of the robot:
-        a wall grazing the side of the body, which the cone misses, stops a forward
-        step (and, in the simulator as on a real robot, the turn with it).
+        True for a reading closer than safety_distance within the travel cone of that
+        direction, or one within ``footprint_radius`` + BODY_MARGIN anywhere in that half
+        of the robot: a wall grazing the side of the body, which the cone misses, stops a
+        forward step (and, in the simulator as on a real robot, the turn with it).
         """
         d = self.params['safety_distance']
         if d <= 0.0 or self._scan is None:
             return False
-        ranges, angles = self._scan_arrays()
-        rel = np.abs(np.angle(np.exp(1j * (angles - direction))))
-        valid = np.isfinite(ranges) & (ranges >= self._scan.range_min)
+        ranges, off = self._readings()
+        rel = math.pi - off if backward else off  # angle off the direction of travel
         body = self.params['footprint_radius'] + BODY_MARGIN
-        return bool(np.any(valid & (((rel <= TRAVEL_CONE) & (ranges < d))
-                                    | ((rel < 0.5 * math.pi) & (ranges < body)))))
+        return bool(np.any(((rel <= TRAVEL_CONE) & (ranges < d))
+                           | ((rel < 0.5 * math.pi) & (ranges < body))))
 
     def _regulated_lookahead(self) -> float:
         """Pure pursuit's lookahead [m], shortened near obstacles ahead.
@@ -298,9 +307,8 @@ class ControllerNode(Node):
         p = self.params
         if self._scan is None:
             return p['lookahead']
-        ranges, angles = self._scan_arrays()
-        front = (np.abs(np.angle(np.exp(1j * angles))) < 0.5 * math.pi) & np.isfinite(ranges) \
-            & (ranges >= self._scan.range_min)
+        ranges, off = self._readings()
+        front = off < 0.5 * math.pi
         if not front.any():
             return p['lookahead']
         near = float(ranges[front].min())
@@ -313,7 +321,8 @@ class ControllerNode(Node):
         target = to_robot_frame(self._tracker.lookahead_point(pose[:2],
                                                               p['recovery_lookahead']), pose)
         bearing = math.atan2(target[1], target[0])
-        v = 0.0 if self._obstacle_within(math.pi) else -RECOVERY_SPEED * p['max_linear_speed']
+        blocked_behind = self._obstacle_within(backward=True)
+        v = 0.0 if blocked_behind else -RECOVERY_SPEED * p['max_linear_speed']
         return v, RECOVERY_TURN_GAIN * bearing
 
     def watchdog_callback(self):
@@ -362,7 +371,7 @@ class ControllerNode(Node):
         else:
             self._pursuit.lookahead = self._regulated_lookahead()
             v, omega = self._pursuit.command(pose)
-        if v > 0.0 and self._obstacle_within(0.0):
+        if v > 0.0 and self._obstacle_within():
             self.get_logger().warning('obstacle within safety_distance ahead: no forward '
                                       'motion, backing off', throttle_duration_sec=2.0)
             v, omega = self._recovery_command(pose)
