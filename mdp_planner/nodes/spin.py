@@ -14,7 +14,8 @@ from __future__ import annotations
 import threading
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import (ExternalShutdownException, ShutdownException,
+                             SingleThreadedExecutor)
 
 
 def spin_node(node_class, args=None):
@@ -46,7 +47,7 @@ class IsolatedExecutors:
     def _spin(executor):
         try:
             executor.spin()
-        except (ExternalShutdownException, rclpy.executors.ShutdownException):
+        except (ExternalShutdownException, ShutdownException):
             pass
 
     def start(self):
