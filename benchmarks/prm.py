@@ -2,7 +2,7 @@
 
 Three parts, all in one run so that the ratios compare like with like on a busy machine:
 
-``maps``    ``../shared/maps/depot`` and ``warehouse`` at N = 1,000 / 2,000 / 5,000 / 20,000
+``maps``    ``config/maps/depot`` and ``warehouse`` at N = 1,000 / 2,000 / 5,000 / 20,000
             milestones (k = 10, robot radius 0.2 m): build time (best of 3, from the raw
             map, inflation included), peak memory (tracemalloc peak of the build, and the
             peak RSS of a fresh process that loads the map and builds), query success on
@@ -52,7 +52,7 @@ from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / 'benchmarks' / 'results'
-MAPS = ROOT.parent / 'shared' / 'maps'
+MAPS = ROOT / 'config' / 'maps'
 sys.path.insert(0, str(ROOT))
 
 from mdp_planner.core import maps  # noqa: E402

@@ -2,7 +2,7 @@
 
 Three parts, in one run so that the ratios compare like with like on a busy machine:
 
-``world``  ``../shared/maps/`` tb3_sandbox, depot, warehouse: the static geometry against the
+``world``  ``config/maps/`` tb3_sandbox, depot, warehouse: the static geometry against the
            occupied cells (target: at most 5% static bodies) -- the planar engine's merged
            boxes (numpy, not pybullet bodies) and the pybullet engine's static bodies (one
            concave triangle mesh of the wall faces per map) -- and the as-fast-as-possible
@@ -43,7 +43,7 @@ from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / 'benchmarks' / 'results'
-MAPS = ROOT.parent / 'shared' / 'maps'
+MAPS = ROOT / 'config' / 'maps'
 sys.path.insert(0, str(ROOT))
 
 from mdp_planner.core.occupancy import OccupancyGrid  # noqa: E402

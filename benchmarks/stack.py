@@ -25,7 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
-MAPS = ROOT.parent / 'shared' / 'maps'
+MAPS = ROOT / 'config' / 'maps'
 sys.path.insert(0, str(ROOT))
 
 from mdp_planner.core.maps import rooms_and_doors  # noqa: E402

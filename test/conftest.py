@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / 'shared'
-MAPS = SHARED / 'maps'
-MOVINGAI = SHARED / 'movingai'
+# Everything a test reads lives in the repository: a clone on its own tests itself.
+MAPS = ROOT / 'config' / 'maps'
+MOVINGAI = ROOT / 'test' / 'data' / 'movingai'
 DEFAULT_MAP = ROOT / 'config' / 'maps' / 'tb3_sandbox.yaml'
 PARAMS = ROOT / 'config' / 'params.yaml'
 REAL_MAPS = ['tb3_sandbox', 'depot', 'depot_keepout', 'warehouse']

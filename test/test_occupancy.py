@@ -8,7 +8,7 @@ from PIL import Image
 
 from mdp_planner.core.occupancy import MapLoadError, OccupancyGrid
 
-# Every map in ../shared/maps, so that a map added there is checked without editing this file.
+# Every map in config/maps, so that a map added there is checked without editing this file.
 SHARED_MAPS = sorted(p.stem for p in MAPS.glob('*.yaml'))
 
 

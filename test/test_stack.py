@@ -123,7 +123,7 @@ def test_drive_on_real_map(executor, tmp_path, name):
 
 
 def test_drive_on_depot_with_its_keepout_mask(executor, tmp_path):
-    # depot_keepout in ../shared/maps is a Nav2 keepout-filter mask for depot, not a map:
+    # depot_keepout in config/maps is a Nav2 keepout-filter mask for depot, not a map:
     # map_node serves it on keepout_mask, and no plan segment may cross a lethal cell.
     grid = OccupancyGrid.from_yaml(str(MAPS / 'depot.yaml'))
     mask_path = MAPS / 'depot_keepout.yaml'
