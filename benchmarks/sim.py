@@ -48,7 +48,8 @@ sys.path.insert(0, str(ROOT))
 
 from mdp_planner.core.occupancy import OccupancyGrid  # noqa: E402
 from mdp_planner.sim.nav_env import LocalNavEnv, command_to_action  # noqa: E402
-from mdp_planner.sim.world import GridWalls, World, grid_boxes, wall_mesh  # noqa: E402
+from mdp_planner.sim.walls import GridWalls, grid_boxes, wall_mesh  # noqa: E402
+from mdp_planner.sim.world import World  # noqa: E402
 
 MAP_NAMES = ['tb3_sandbox', 'depot', 'warehouse']
 ENGINES = ['bullet', 'planar', 'bullet-boxes']  # anchor first

@@ -8,9 +8,11 @@ from scipy import ndimage
 
 from conftest import MAPS
 from mdp_planner.core.occupancy import OccupancyGrid
-from mdp_planner.sim.world import (BulletEngine, GridWalls, LidarConfig, PlanarEngine,
-                                   RobotConfig, World, blocked_cells, grid_boxes,
-                                   merge_rectangles, wall_segments)
+from mdp_planner.sim.engines import BulletEngine, PlanarEngine
+from mdp_planner.sim.robot import LidarConfig, RobotConfig
+from mdp_planner.sim.walls import (GridWalls, blocked_cells, grid_boxes, merge_rectangles,
+                                   wall_segments)
+from mdp_planner.sim.world import World
 
 ENGINES = ['bullet', 'planar']
 RES = 0.05
