@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy import sparse
 
-from mdp_planner.core.mdp import (MDP, evaluate_policy, logistic_prior, policy_iteration,
+from mdp_planner.core.mdp import (MDP, logistic_prior, policy_evaluation, policy_iteration,
                                   q_from_v, value_iteration)
 
 
@@ -161,7 +161,7 @@ def test_epsilon_optimality_bound_holds(stopping, tol):
         err = np.abs(vi.V - V_star).max()
         assert vi.converged and err <= vi.bound <= tol
         # The greedy policy is 2 tol-optimal.
-        V_pi = evaluate_policy(mdp, vi.policy)
+        V_pi = policy_evaluation(mdp, vi.policy)
         assert (V_star - V_pi).max() <= 2 * tol + 1e-12
         assert len(vi.residuals) == vi.iterations
 
@@ -279,7 +279,7 @@ def test_undiscounted_bound_holds_on_random_ssps(stay, stopping, tol):
             assert np.abs(vi.V - V_star).max() <= vi.bound + 1e-12
             assert vi.V[-1] == 0.0
             # The returned policy's exact value (sparse linear solve): 2 tol-optimal.
-            V_pi = evaluate_policy(mdp, vi.policy, method='direct')
+            V_pi = policy_evaluation(mdp, vi.policy, method='direct')
             assert 0.0 <= (V_star - V_pi).max() <= 2 * vi.bound + 1e-12
 
 
@@ -300,7 +300,7 @@ def test_improper_policy_is_reported():
     go = np.array([[0.0, 1.0], [0.0, 1.0]])
     mdp = MDP([stay, go], np.array([[-1.0, -1.0], [0.0, 0.0]]), 1.0)
     with pytest.raises(ValueError):
-        evaluate_policy(mdp, [0, 0], method='direct')
+        policy_evaluation(mdp, [0, 0], method='direct')
 
 
 @pytest.mark.parametrize('P, R, gamma, match', [

@@ -1,38 +1,11 @@
-"""Finite Markov decision processes: value iteration, policy iteration, Q from V.
+"""Finite Markov decision processes: value iteration, policy iteration, policy evaluation.
 
 The convention is pymdptoolbox's (Chades et al. 2014): ``P`` is a sequence of ``A``
 sparse (S, S) row-stochastic matrices, ``P[a][s, t] = Pr(t | s, a)``; ``R`` is the (S, A)
-expected immediate reward of taking ``a`` in ``s``; ``gamma`` the discount. Rewards are
-*maximised*: a cost-minimising problem (expected time to a goal) passes ``R = -cost`` and
-reads the expected cost as ``-V``. An optional (S, A) boolean ``mask`` marks the actions
-that exist in each state (route MDPs pad every node to the maximum degree).
-
-Value iteration (Bellman 1957) stacks all actions into one (A*S, S) CSR matrix, so one
-sweep is a single sparse mat-vec, and stops on the MacQueen (1966) / Porteus (1971)
-bounds: with ``d = TV - V``,
-
-    TV + g/(1-g) * min(d)  <=  V*  <=  TV + g/(1-g) * max(d)        (g = gamma < 1),
-
-so the mid-point of the bounds is within ``g/(1-g) * span(d) / 2`` of V* in sup-norm. The
-span of ``d`` shrinks much faster than its sup-norm on well-mixing MDPs, which is where
-the speed comes from; the bound is still a guarantee, not a heuristic. Policy iteration
-(Howard 1960) evaluates each policy with one sparse linear solve.
-
-Without discounting (``gamma == 1``, a stochastic shortest path problem such as the route
-MDP) there is no contraction factor; the stop uses the expected number of steps instead.
-In costs ``J = -V``, with ``mu`` greedy w.r.t. ``J``, ``d = TJ - J`` on the non-terminal
-states (terminal: every available action a zero-reward self loop; their value is pinned
-to 0) and ``N_pi`` the expected number of steps to termination under ``pi``,
-
-    TJ + (N* - 1) min(d)  <=  J*  <=  J_mu  <=  TJ + (N_mu - 1) max(d)
-
-(Bertsekas, *Dynamic Programming and Optimal Control* II, SSP error bounds). When every
-non-terminal action costs between ``c_min > 0`` and ``c_max``, ``J_pi / c_max <= N_pi <=
-J_pi / c_min`` turns both sides into bounds on ``J*`` that need no ``N`` (Hansen, UAI
-2011, "Suboptimality bounds for stochastic shortest path problems"); ``max(d) < c_min``
-also proves ``mu`` proper. Value iteration returns the mid-point of those bounds once
-their half-width is ``<= tol``. If some non-terminal action costs ``<= 0`` no such bound
-is known: it then stops when ``max |TV - V| <= tol`` and reports ``bound = inf``.
+expected immediate reward; ``gamma`` the discount. Rewards are *maximised*: a cost
+problem (expected time to a goal) passes ``R = -cost`` and reads the cost as ``-V``. An
+optional (S, A) boolean ``mask`` marks the actions that exist in each state. Value
+iteration stops on guaranteed error bounds (:func:`value_iteration`).
 """
 
 from __future__ import annotations
@@ -40,7 +13,7 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Optional, Sequence
+from typing import Sequence
 
 import numpy as np
 from scipy import sparse
@@ -190,8 +163,8 @@ def value_iteration(mdp: MDP, tol: float = 1e-6, V0=None, max_iter: int = 100_00
     tol : float
         Accuracy of the returned values: stops once ``max |V - V*| <= tol`` is guaranteed
         (``bound``); the greedy policy returned is then ``2 tol``-optimal. For ``gamma ==
-        1`` the guarantee needs every non-terminal action to cost ``> 0`` (module
-        docstring); otherwise it stops when ``max |TV - V| <= tol``, which promises nothing
+        1`` the guarantee needs every non-terminal action to cost ``> 0`` (Notes);
+        otherwise it stops when ``max |TV - V| <= tol``, which promises nothing
         about V* (``bound = inf``).
     V0 : (S,) array_like, optional
         Warm start (default zeros); any finite vector converges. With ``gamma == 1`` its
@@ -203,6 +176,29 @@ def value_iteration(mdp: MDP, tol: float = 1e-6, V0=None, max_iter: int = 100_00
         mid-point. ``'residual'``: the same bounds from the sup-norm residual ``r = max |TV
         - V|`` alone (``min(d), max(d)`` replaced by ``-r, r``; for ``gamma < 1`` the
         textbook rule ``r <= tol (1 - gamma) / gamma``), return ``TV``.
+
+    Notes
+    -----
+    All actions are stacked into one (A*S, S) CSR matrix, so one sweep is a single sparse
+    mat-vec. For ``gamma < 1`` the stop is the MacQueen (1966) / Porteus (1971) bound:
+    with ``d = TV - V``,
+
+        TV + g/(1-g) * min(d)  <=  V*  <=  TV + g/(1-g) * max(d),
+
+    whose mid-point is within ``g/(1-g) * span(d) / 2`` of V*; ``span(d)`` shrinks much
+    faster than its sup-norm on well-mixing MDPs. For ``gamma == 1`` (a stochastic
+    shortest path problem such as the route MDP), in costs ``J = -V`` with ``mu`` greedy,
+    ``d = TJ - J`` on the non-terminal states (terminal: every available action a
+    zero-reward self loop, value pinned to 0) and ``N_pi`` the expected number of steps
+    to termination under ``pi``,
+
+        TJ + (N* - 1) min(d)  <=  J*  <=  J_mu  <=  TJ + (N_mu - 1) max(d)
+
+    (Bertsekas, *Dynamic Programming and Optimal Control* II, SSP error bounds). When
+    every non-terminal action costs between ``c_min > 0`` and ``c_max``, ``J_pi / c_max
+    <= N_pi <= J_pi / c_min`` makes both sides bounds on ``J*`` that need no ``N``
+    (Hansen, UAI 2011, "Suboptimality bounds for stochastic shortest path problems");
+    ``max(d) < c_min`` also proves ``mu`` proper.
 
     """
     if stopping not in STOPPING:
@@ -260,7 +256,7 @@ def value_iteration(mdp: MDP, tol: float = 1e-6, V0=None, max_iter: int = 100_00
 
 
 def _ssp_stop(TV, d, ssp, residual_only: bool) -> tuple:
-    """``(V, bound)`` of the SSP error bounds (module docstring) after one sweep.
+    """``(V, bound)`` of the SSP error bounds (:func:`value_iteration`) after one sweep.
 
     In costs ``J1 = TJ``: ``J_mu <= U`` and ``J* >= L``, each the fixed point of the
     bound with ``N`` replaced by ``J / c_min`` or ``J / c_max`` (whichever side is valid
@@ -311,7 +307,7 @@ def policy_matrix(mdp: MDP, policy) -> tuple:
     return sparse.csr_matrix(rows), mdp.R[s, policy]
 
 
-def evaluate_policy(mdp: MDP, policy, method: str = 'auto', rtol: float = 1e-12) -> np.ndarray:
+def policy_evaluation(mdp: MDP, policy, method: str = 'auto', rtol: float = 1e-12) -> np.ndarray:
     """Exact value of a deterministic policy: solve ``(I - gamma P_pi) V = R_pi``.
 
     ``method``: ``'direct'`` (SuperLU; best on planar route graphs, hopeless on large
@@ -376,7 +372,7 @@ def policy_iteration(mdp: MDP, policy0=None, V0=None, max_iter: int = 1000,
     converged = False
     s = np.arange(mdp.S)
     for it in range(1, max_iter + 1):
-        V = evaluate_policy(mdp, policy, method=method)
+        V = policy_evaluation(mdp, policy, method=method)
         Q = q_from_v(mdp, V)
         best = Q.max(axis=1)
         residuals.append(float(np.abs(best - V).max()))
@@ -395,13 +391,3 @@ def policy_iteration(mdp: MDP, policy0=None, V0=None, max_iter: int = 1000,
 def greedy_policy(mdp: MDP, V) -> np.ndarray:
     """(S,) action maximising ``R + gamma P V`` in each state."""
     return q_from_v(mdp, V).argmax(axis=1)
-
-
-def optimality_gap(mdp: MDP, V, policy=None) -> Optional[float]:
-    """``max |V - V_pi|`` where ``pi`` is ``policy`` (default greedy w.r.t. ``V``), exactly.
-
-    A small helper for tests and benchmarks: the distance of ``V`` from the exact value of
-    its own greedy policy.
-    """
-    policy = greedy_policy(mdp, V) if policy is None else policy
-    return float(np.abs(np.asarray(V) - evaluate_policy(mdp, policy)).max())
