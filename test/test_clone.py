@@ -9,12 +9,13 @@ import os
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 from conftest import ROOT
 
-# Tests that read the maps and the MovingAI files; quick enough to run twice.
-DATA_TESTS = ['test/test_occupancy.py', 'test/test_movingai.py', 'test/test_segments.py']
+# Tests that read the maps and the MovingAI files (every file of both folders); the
+# second maze test repeats the first's reads with other searches, so it runs only once.
+DATA_TESTS = ['test/test_occupancy.py', 'test/test_movingai.py', 'test/test_segments.py',
+              '-k', 'not maze_single_pair']
 
 AUDIT = '''
 import sys
@@ -69,8 +70,9 @@ def test_data_tests_pass_in_a_lone_copy(tmp_path):
     (site / 'sitecustomize.py').write_text(AUDIT.format(outside=str(ROOT.parent) + os.sep,
                                                         inside=str(clone) + os.sep))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(clone), str(site)]))
-    where = subprocess.run([sys.executable, '-c', 'import mdp_planner; print(mdp_planner.__file__)'],
-                           cwd=clone, env=env, capture_output=True, text=True, check=True)
+    probe = 'import mdp_planner; print(mdp_planner.__file__)'
+    where = subprocess.run([sys.executable, '-c', probe], cwd=clone, env=env,
+                           capture_output=True, text=True, check=True)
     assert where.stdout.startswith(str(clone)), where.stdout
     proc = subprocess.run([sys.executable, '-m', 'pytest', '-q', '-p', 'no:cacheprovider',
                            *DATA_TESTS], cwd=clone, env=env, capture_output=True, text=True,

@@ -31,7 +31,7 @@ def test_point_segment_distance_matches_brute_force():
 
 
 def test_nearest_segment_and_distance():
-    assert polyline.nearest_segment([2.5, 1.0], L_PATH) == 0
+    assert polyline.nearest_segment([1.0, 0.5], L_PATH) == 0
     assert polyline.nearest_segment([3.5, 3.0], L_PATH) == 1
     assert polyline.distance_to_polyline([3.5, 3.0], L_PATH) == pytest.approx(0.5)
     assert polyline.distance_to_polyline([1.0, 1.0], [[0.0, 0.0]]) == pytest.approx(math.sqrt(2))
