@@ -27,7 +27,6 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <exec_depend>python3-networkx</exec_depend>
   <!-- Pillow: PNG maps (core/occupancy.py) -->
   <exec_depend>python3-pil</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
@@ -42,6 +41,7 @@
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-networkx</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

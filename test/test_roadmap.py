@@ -1,6 +1,7 @@
 """Tests of the probabilistic roadmap (mdp_planner.core.roadmap) and the generated maps."""
 
 import logging
+import sys
 
 import numpy as np
 import pytest
@@ -267,6 +268,26 @@ def test_from_graph_normalises_edges():
     assert rm.components().tolist() == [0, 0, 0]
     with pytest.raises(ValueError, match='out of range'):
         Roadmap.from_graph(nodes, [[0, 3]])
+
+
+def test_to_networkx_is_the_same_graph(monkeypatch):
+    import networkx as nx
+    raw = maps.split_by_wall(10.0, 6.0, 0.05, door_width=0.0)
+    rm = build_prm(raw, 400, robot_radius=RADIUS, seed=3)
+    g = rm.to_networkx()
+    assert g.number_of_nodes() == rm.n_nodes and g.number_of_edges() == rm.n_edges
+    assert sorted(sorted(e) for e in g.edges) == rm.edges.tolist()
+    assert np.array_equal([g.nodes[i]['pos'] for i in range(rm.n_nodes)], rm.nodes)
+    assert [g.edges[i, j]['weight'] for i, j in rm.edges.tolist()] == rm.lengths.tolist()
+    assert nx.number_connected_components(g) == len(np.unique(rm.components())) == 2
+    ours = csgraph.dijkstra(rm.csr(), indices=0)
+    theirs = nx.single_source_dijkstra_path_length(g, 0)
+    reached = np.flatnonzero(np.isfinite(ours))
+    assert sorted(theirs) == reached.tolist()
+    np.testing.assert_allclose([theirs[i] for i in reached], ours[reached], atol=1e-9)
+    monkeypatch.setitem(sys.modules, 'networkx', None)  # as if it were not installed
+    with pytest.raises(ImportError, match='pip install networkx'):
+        rm.to_networkx()
 
 
 def test_save_load_round_trip(tmp_path):

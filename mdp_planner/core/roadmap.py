@@ -1,13 +1,8 @@
 """Probabilistic roadmaps (PRM, Kavraki et al. 1996) over an occupancy grid.
 
 A :class:`Roadmap` is an undirected graph of collision-free milestones in the map frame
-(metres) joined by straight, collision-free edges. :func:`build_prm` samples milestones in
-the free space of the grid inflated by the robot radius, joins each to its k nearest
-neighbours (scipy cKDTree; or the PRM* count of Karaman & Frazzoli 2011) and checks every
-candidate edge in one batched pass with :meth:`OccupancyGrid.segments_free`, which is
-exact at grid resolution. Narrow passages (doors) get extra milestones from a
-narrow-passage sampler, joined to the uniform milestones around them, and milestones left
-outside the largest component look further for a visible milestone of another component.
+[m] joined by straight, collision-free edges; :func:`build_prm` builds one on the grid
+inflated by the robot radius and can cache it on disk.
 """
 
 from __future__ import annotations
@@ -120,6 +115,24 @@ class Roadmap:
     def degree(self) -> np.ndarray:
         """(N,) number of edges at each milestone."""
         return np.bincount(self.edges.ravel(), minlength=self.n_nodes)
+
+    def to_networkx(self):
+        """The roadmap as a ``networkx.Graph``, for analysis with networkx's algorithms.
+
+        Node ``i`` is milestone ``i`` with attribute ``pos = (x, y)`` [m, map frame]; each
+        edge has ``weight`` = its length [m]. networkx is not a runtime dependency of the
+        planner: this is the one method that needs it (ImportError otherwise).
+        """
+        try:
+            import networkx as nx
+        except ImportError as exc:
+            raise ImportError('Roadmap.to_networkx needs networkx: pip install networkx '
+                              '(or apt install python3-networkx)') from exc
+        graph = nx.Graph()
+        graph.add_nodes_from((i, {'pos': (x, y)}) for i, (x, y) in enumerate(self.nodes.tolist()))
+        graph.add_weighted_edges_from(zip(self.edges[:, 0].tolist(), self.edges[:, 1].tolist(),
+                                          self.lengths.tolist()))
+        return graph
 
     # ------------------------------------------------------------------ queries
     def connect(self, points, grid: OccupancyGrid, k: int = 10,
