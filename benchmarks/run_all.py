@@ -1,10 +1,10 @@
-"""make bench: run every benchmark and regenerate the README's benchmark section.
+"""make bench: run every benchmark and regenerate docs/benchmarks.md.
 
 Each benchmark prints its table on stdout (progress bars go to stderr) and writes JSON
-under benchmarks/results/. The README section between the two markers below is
+under benchmarks/results/. The section of docs/benchmarks.md between its two markers is
 rewritten with each command and the table it printed (benchmarks not run keep their
-subsection). ``--quick`` passes ``--quick`` to every benchmark (a smaller
-configuration, minutes instead of an hour).
+subsection); the README carries only the headline figures. ``--quick`` passes ``--quick``
+to every benchmark (a smaller configuration, minutes instead of an hour).
 """
 
 import argparse
@@ -30,7 +30,7 @@ def run(name, quick):
 
 
 def main():
-    """Run the benchmarks named on the command line (default: all) and update README."""
+    """Run the benchmarks named on the command line (default: all); update docs/benchmarks.md."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('names', nargs='*', help=f'benchmarks to run (default: {BENCHMARKS})')
     p.add_argument('--quick', action='store_true')
@@ -38,10 +38,10 @@ def main():
     unknown = set(args.names) - set(BENCHMARKS)
     if unknown:
         p.error(f'unknown benchmarks {sorted(unknown)}; choose from {BENCHMARKS}')
-    readme = ROOT / 'README.md'
-    text = readme.read_text()
+    doc = ROOT / 'docs' / 'benchmarks.md'
+    text = doc.read_text()
     if START not in text or END not in text:
-        p.error(f'README.md lacks the {START} ... {END} markers')
+        p.error(f'docs/benchmarks.md lacks the {START} ... {END} markers')
     head, rest = text.split(START, 1)
     old_body, tail = rest.split(END, 1)
     sections = split_sections(old_body)
@@ -54,12 +54,12 @@ def main():
     # Benchmarks not run this time keep their section as it was.
     order = BENCHMARKS + [n for n in sections if n not in BENCHMARKS]
     body = '\n'.join(sections[n].rstrip('\n') + '\n' for n in order if n in sections)
-    readme.write_text(f'{head}{START}\n{body}\n{END}{tail}')
-    print('README.md benchmark section updated')
+    doc.write_text(f'{head}{START}\n{body}\n{END}{tail}')
+    print('docs/benchmarks.md updated')
 
 
 def split_sections(body: str) -> dict:
-    """``{name: text}`` of the ``### name`` subsections of the README benchmark section."""
+    """``{name: text}`` of the ``### name`` subsections of the benchmark section."""
     sections, name = {}, None
     for line in body.splitlines(keepends=True):
         if line.startswith('### '):
