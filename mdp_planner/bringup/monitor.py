@@ -1,4 +1,4 @@
-"""stack_monitor: sends the goal, drops blockers, and records a run of the whole stack.
+"""The stack's monitor: sends the goal, drops blockers, and records a run of the whole stack.
 
 It is the tester/user side of the stack: it waits until the map, the roadmap and the
 robot's odometry are there, publishes ``goal_pose``, optionally places blockers on the
@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import threading
 
-import numpy as np
 from geometry_msgs.msg import Pose, PoseArray, PoseStamped
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry, Path
@@ -19,6 +18,7 @@ from rclpy.node import Node
 from std_msgs.msg import UInt32
 from visualization_msgs.msg import MarkerArray
 
+from mdp_planner.core.polyline import nearest_segment, path_length, point_along
 from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_points, pose_xy_yaw,
                                            yaw_to_quaternion)
 from mdp_planner.nodes.parameters import Param, ParameterSet
@@ -26,18 +26,7 @@ from mdp_planner.nodes.qos import LATCHED, RELIABLE
 from mdp_planner.tools.record import RunRecord
 
 STOPPED_SPEED = 0.02  # [m/s, rad/s] below this the robot counts as at rest
-
-
-def point_along(points: np.ndarray, distance: float) -> np.ndarray:
-    """The point ``distance`` [m] along the polyline ``points`` (clamped to its ends)."""
-    seg = np.diff(points, axis=0)
-    lengths = np.hypot(seg[:, 0], seg[:, 1])
-    cum = np.concatenate([[0.0], np.cumsum(lengths)])
-    distance = float(np.clip(distance, 0.0, cum[-1]))
-    i = min(int(np.searchsorted(cum, distance, side='right')) - 1, len(seg) - 1)
-    if lengths[i] == 0.0:
-        return points[i]
-    return points[i] + (distance - cum[i]) / lengths[i] * seg[i]
+ETA_WINDOW = 5.0  # [s] sim time over which the progress line averages the speed
 
 
 class StackMonitor(Node):
@@ -128,8 +117,7 @@ class StackMonitor(Node):
     # ------------------------------------------------------------------ actions
     def _demo_blocker_pose(self, points):
         """A blocker on the first plan, far enough from both ends that the lidar sees it."""
-        seg = np.diff(points, axis=0)
-        length = float(np.hypot(seg[:, 0], seg[:, 1]).sum())
+        length = path_length(points)
         s = min(self.params['blocker_distance'], max(0.5 * length, length - 1.0))
         x, y = point_along(points, s)
         return [float(x), float(y)]
@@ -173,13 +161,51 @@ class StackMonitor(Node):
             if self.blockers:
                 self._publish_blockers()
 
+    def distance_to_go(self) -> float:
+        """Path length [m] left: along the latest route (or plan) from the robot's pose.
+
+        Call with the lock held. The straight line when nothing was planned yet.
+        """
+        x, y = self.pose[:2]
+        paths = self.record.routes or self.record.plans
+        pts = paths[-1]['points'] if paths else []
+        if len(pts) < 2:
+            gx, gy = self.record.goal[:2]
+            return math.hypot(x - gx, y - gy)
+        i = nearest_segment((x, y), pts)
+        (ax, ay), (bx, by) = pts[i], pts[i + 1]
+        dx, dy = bx - ax, by - ay
+        u = min(1.0, max(0.0, ((x - ax) * dx + (y - ay) * dy) / max(dx * dx + dy * dy, 1e-12)))
+        px, py = ax + u * dx, ay + u * dy
+        return (math.hypot(x - px, y - py) + math.hypot(bx - px, by - py)
+                + path_length(pts[i + 1:]))
+
+    def recent_speed(self, window: float = ETA_WINDOW) -> float:
+        """Mean speed [m/s] over the last ``window`` sim seconds of the trajectory (lock held)."""
+        traj = self.record.trajectory
+        if len(traj) < 2:
+            return 0.0
+        t_end = traj[-1][0]
+        recent = [r for r in traj[-400:] if r[0] >= t_end - window]
+        if len(recent) < 2 or recent[-1][0] <= recent[0][0]:
+            return 0.0
+        return path_length([r[1:3] for r in recent]) / (recent[-1][0] - recent[0][0])
+
     def progress_line(self) -> str:
-        """One status line: sim time, distance to goal, route changes, collisions."""
+        """One status line: sim time, distance to go, ETA (sim s), route changes, collisions."""
         with self.lock:
             if self.pose is None:
                 return 'waiting for odometry'
-            gx, gy = self.record.goal[:2]
-            d = math.hypot(self.pose[0] - gx, self.pose[1] - gy)
-            return (f't={self.record.sim_time:7.2f} s  to goal {d:6.2f} m  '
-                    f'routes {len(self.record.routes):3d} (changes '
-                    f'{self.record.route_changes()})  collisions {self.record.collisions}')
+            if not self.goal_sent:
+                return f't={self.record.sim_time:7.2f} s  waiting for the map and roadmap'
+            to_go = self.distance_to_go()
+            speed = self.recent_speed()
+            if self.record.success:
+                eta = 'arrived'
+            elif speed > STOPPED_SPEED:
+                eta = f'ETA {to_go / speed:5.1f} s'
+            else:
+                eta = 'ETA    ? s'
+            return (f't={self.record.sim_time:7.2f} s  to go {to_go:6.2f} m  {eta}  '
+                    f'route changes {self.record.route_changes()}  '
+                    f'collisions {self.record.collisions}')

@@ -30,8 +30,7 @@ NODES = {
     'controller_node': ('mdp_planner.nodes.controller_node', 'ControllerNode'),
 }
 
-DEFAULT_START = (-2.0, -0.5, 0.0)   # [m, m, rad] on the embedded TurtleBot3 sandbox map
-DEFAULT_GOAL = (1.9, 0.5, 0.0)
+DEFAULT_GOAL = (1.9, 0.5, 0.0)   # [m, m, rad] on the embedded TurtleBot3 sandbox map
 
 
 def parse_args(argv=None):
@@ -39,7 +38,7 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(prog='stack', description=__doc__.split('\n\n')[0])
     p.add_argument('--map', default='', help='map_server YAML (default: the embedded map)')
     p.add_argument('--start', nargs=3, type=float, metavar=('X', 'Y', 'YAW'),
-                   default=DEFAULT_START, help='robot start pose [m m rad]')
+                   default=package_paths.DEFAULT_START_POSE, help='robot start pose [m m rad]')
     p.add_argument('--goal', nargs=3, type=float, metavar=('X', 'Y', 'YAW'),
                    default=DEFAULT_GOAL, help='goal pose [m m rad]')
     p.add_argument('--params-file', default=str(package_paths.default_params()),
@@ -138,7 +137,7 @@ def run(args) -> RunRecord:
     from rclpy.parameter import Parameter
 
     from mdp_planner.nodes.spin import IsolatedExecutors
-    from mdp_planner.nodes.stack_monitor import StackMonitor
+    from mdp_planner.bringup.monitor import StackMonitor
 
     map_path = str(Path(args.map).resolve()) if args.map else str(package_paths.default_map())
     record = RunRecord(map=map_path, start=list(args.start), goal=list(args.goal),
