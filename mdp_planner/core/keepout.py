@@ -1,10 +1,8 @@
 """Keepout zones from a Nav2 keepout-filter mask (``nav_msgs/OccupancyGrid`` format).
 
-Nav2's KeepoutFilter reads a mask grid: 100 is a keepout (lethal) cell, 1..99 grade the
-cost of passing (a ``scale``-mode mask), 0 and unknown (-1) have no effect. Here a lethal
-cell forbids any edge or grid move that crosses it, and a graded cell of value ``m``
-makes each metre travelled in it cost ``1 + weight * m / 100`` metres. The mask may have
-its own resolution and origin: it is looked up in the map frame.
+A lethal cell (100) forbids any edge or grid move that crosses it; a graded cell (1..99,
+value ``m``) makes each metre in it cost ``1 + weight * m / 100`` m; 0 and unknown have
+no effect. The mask has its own resolution and origin and is looked up in the map frame.
 """
 
 from __future__ import annotations

@@ -1,14 +1,8 @@
 """Occupancy grids with Nav2 map_server semantics, inflation and batched collision checks.
 
-The grid is stored in ROS ``nav_msgs/OccupancyGrid`` order: ``data[row, col]`` with row 0
-at the map origin (the *bottom* row of the image), values 0 free, 100 occupied, -1
-unknown and 1..99 in ``scale`` mode. World coordinates are metres in the map frame.
-
-The YAML/PGM loader follows nav2_map_server's ``map_io.cpp``:
-``occ = (255 - pixel) / 255`` (``shade`` when ``negate: 1``), then by ``mode``:
-trinary (``occ > occupied_thresh`` occupied, ``occ < free_thresh`` free, else unknown),
-scale (in between is ``rint(100 * (occ - free) / (occupied - free))``; transparent
-pixels unknown) or raw (the pixel value itself when 0..100, else unknown).
+``data[row, col]`` is in ROS ``nav_msgs/OccupancyGrid`` order (row 0 at the map origin,
+the *bottom* row of the image): 0 free, 100 occupied, -1 unknown, 1..99 in ``scale``
+mode. World coordinates are metres in the map frame.
 """
 
 from __future__ import annotations
@@ -426,7 +420,14 @@ def _read_pgm(path: str) -> np.ndarray:
 
 
 def pixels_to_occupancy(pixels, alpha, mode, negate, occupied_thresh, free_thresh):
-    """Nav2 map_server's pixel -> occupancy rule; rows stay in image order (row 0 = top)."""
+    """Nav2 map_server's pixel -> occupancy rule; rows stay in image order (row 0 = top).
+
+    As nav2_map_server's ``map_io.cpp``: ``occ = (255 - pixel) / 255`` (``shade`` when
+    ``negate``), then by ``mode``: trinary (``occ > occupied_thresh`` occupied, ``occ <
+    free_thresh`` free, else unknown), scale (in between is ``rint(100 * (occ - free) /
+    (occupied - free))``; transparent pixels unknown) or raw (the pixel value itself when
+    0..100, else unknown).
+    """
     pixels = np.asarray(pixels, dtype=np.float64)
     shade = pixels / 255.0
     occ = shade if negate else 1.0 - shade

@@ -1,14 +1,8 @@
 """Particle swarm optimisation (Kennedy & Eberhart 1995), vectorised over the swarm.
 
-Global-best PSO with the constriction weights of Clerc & Kennedy 2002 written as inertia
-form (``w = 0.7298``, ``c1 = c2 = 1.49618``): per particle i and dimension d,
-
-    v <- w v + c1 r1 (p_best - x) + c2 r2 (g_best - x),   x <- clip(x + v, low, high)
-
-with r1, r2 ~ U(0, 1) drawn per particle and dimension; velocities start uniform in
-+-(high - low) / 2. The objective is called once per
-iteration on the whole (P, D) swarm, so ``iters`` iterations cost ``iters * P``
-evaluations (the same count as pyswarms' ``GlobalBestPSO.optimize(f, iters)``).
+Global-best PSO with Clerc & Kennedy's (2002) constriction weights in inertia form. The
+objective gets the whole (P, D) swarm at once, so ``iters`` iterations cost ``iters * P``
+evaluations, as pyswarms' ``GlobalBestPSO.optimize(f, iters)``.
 """
 
 from __future__ import annotations
@@ -24,6 +18,12 @@ def minimize(f, bounds, n_particles: int = 30, iters: int = 100, seed: int = 0,
              w: float = W, c1: float = C1, c2: float = C2, x0=None,
              v_max=None):
     """Minimise ``f`` over the box ``bounds`` with a global-best particle swarm.
+
+    Per particle and dimension, with r1, r2 ~ U(0, 1) drawn for each,
+
+        v <- w v + c1 r1 (p_best - x) + c2 r2 (g_best - x),   x <- clip(x + v, low, high);
+
+    velocities start uniform in +-(high - low) / 2.
 
     Parameters
     ----------

@@ -1,26 +1,8 @@
 """Tabular Q-learning (Watkins 1989) with optional Dyna-Q planning (Sutton 1990).
 
-The interface is stable-baselines3's, so swapping in an SB3 agent for a comparison is one
-line: ``QLearning(env, learning_rate, gamma, ..., seed)``, ``learn(total_timesteps,
-callback=None, progress_bar=False)``, ``predict(obs, deterministic=True) -> (action,
-state)``, ``save(path)``, ``QLearning.load(path)``.
-
-Works on any gymnasium env with ``Discrete`` observation and action spaces. An env whose
-``unwrapped`` has an ``action_mask`` attribute, a static (S, A) bool array (the route env
-of :mod:`mdp_planner.core.route_mdp` pads nodes to the maximum degree), only ever gets
-available actions; a method of that name (Taxi's ``action_mask(state)``) is ignored.
-
-The update after a step ``(s, a, r, s')`` is Watkins' one-step rule
-
-    Q(s, a) <- Q(s, a) + alpha [r + gamma max_b Q(s', b) - Q(s, a)],
-
-with ``max_b Q(s', b)`` dropped on termination (not on truncation). Three things speed it
-up, all optional: optimistic initial values (``q_init`` above the best return makes every
-untried action attractive, so exploration is systematic rather than random), linear
-alpha / epsilon schedules (SB3 style, over the fraction of ``total_timesteps`` done), and
-Dyna-Q planning: after each real step, ``planning_steps`` extra updates replay the last
-outcome seen for (s, a) pairs drawn uniformly from those visited (exact for deterministic
-envs such as Taxi; a sample model otherwise).
+The interface is stable-baselines3's (``QLearning(env, ...)``, ``learn``, ``predict``,
+``save``, ``QLearning.load``), so swapping in an SB3 agent for a comparison is one line.
+Works on gymnasium envs with ``Discrete`` observation and action spaces.
 """
 
 from __future__ import annotations
@@ -88,6 +70,19 @@ def _schedule_from_json(value):
 
 class QLearning:
     """Tabular Q-learning agent.
+
+    After a step ``(s, a, r, s')`` Watkins' one-step rule
+
+        Q(s, a) <- Q(s, a) + alpha [r + gamma max_b Q(s', b) - Q(s, a)],
+
+    with ``max_b Q(s', b)`` dropped on termination (not on truncation). Optional speed-ups:
+    optimistic ``q_init`` (above the best return: exploration becomes systematic), linear
+    alpha / epsilon schedules over the fraction of ``total_timesteps`` done (SB3 style),
+    and Dyna-Q: after each real step, ``planning_steps`` updates replay the last outcome
+    seen for visited (s, a) pairs drawn uniformly (exact for deterministic envs such as
+    Taxi, a sample model otherwise). An env whose ``unwrapped.action_mask`` is a static
+    (S, A) bool array (the route env pads nodes to the maximum degree) only ever gets
+    available actions; a method of that name (Taxi's ``action_mask(state)``) is ignored.
 
     Parameters
     ----------

@@ -1,17 +1,8 @@
 """Procedural obstacle layouts for training the local controller (grids, no physics).
 
-Every layout is a square arena with a wall around it, drawn into an
-:class:`OccupancyGrid` (row 0 at the origin, origin (0, 0)); all rectangles are snapped to
-whole cells so that the grid and the boxes built from it agree exactly.
-
-Kinds (``KINDS``):
-
-- ``empty``: the arena walls only.
-- ``cluttered``: axis-aligned boxes 0.2-0.8 m, ``density`` scales their number (3-16).
-- ``corridors``: parallel walls 0.8-1.4 m apart with gaps, so the way runs along and
-  between corridors.
-- ``doors``: one or two walls across the arena, each with a doorway 0.6-0.9 m wide; the
-  layout's ``split`` says where, so start and target can be put on opposite sides.
+Every layout is a square arena with a wall around it, an :class:`OccupancyGrid` with
+origin (0, 0); rectangles snap to whole cells so the grid and the boxes built from it
+agree exactly.
 """
 
 from __future__ import annotations
@@ -58,9 +49,14 @@ def _fill(data: np.ndarray, x0: float, y0: float, x1: float, y1: float, resoluti
 
 def make_layout(kind: str, rng: np.random.Generator, density: float = 1.0,
                 size: float = ARENA_SIZE, resolution: float = RESOLUTION) -> Layout:
-    """Generate a ``kind`` layout (see the module docstring) from ``rng``.
+    """Generate a ``kind`` layout from ``rng``.
 
-    ``density`` in [0, 1] scales how many obstacles a layout gets (curriculum).
+    Kinds (``KINDS``): ``empty`` (the arena walls only); ``cluttered`` (axis-aligned
+    boxes 0.2-0.8 m, 3-16 of them); ``corridors`` (parallel walls 0.8-1.4 m apart with
+    gaps, so the way runs along and between corridors); ``doors`` (one or two walls
+    across the arena, each with a doorway 0.6-0.9 m wide; ``split`` says where, so start
+    and target can be put on opposite sides). ``density`` in [0, 1] scales how many
+    obstacles a layout gets (curriculum).
     """
     if kind not in KINDS:
         raise ValueError(f'kind must be one of {KINDS}, got {kind!r}')
