@@ -1,33 +1,10 @@
 """Route choice on a roadmap as a Markov decision process (a stochastic shortest path).
 
-States are roadmap nodes; in node ``u`` the action ``u -> v`` (one per incident edge,
-padded to the maximum degree and masked) succeeds with the edge's probability ``p_uv``:
-the robot reaches ``v`` after ``length / nominal_speed`` seconds. It fails with ``1 -
-p_uv``: the robot finds the edge blocked and is back at ``u``, having lost the edge's
-``failure_cost`` seconds. The goal is absorbing. Rewards are negative times (the
-pymdptoolbox convention of :mod:`mdp_planner.core.mdp`), so ``-V[u]`` is the expected time
-[s] from ``u`` to the goal when ``gamma == 1``, the default.
-
-What happens after a failure depends on the blocker. A transient one (a person passing)
-may be gone at the next try, so the robot is back in state ``u`` and may retry at once.
-One that outlasts the robot's visit (a shut door) is still there: a share ``persistent_uv``
-of the failures leads to an extra state "at ``u``, with ``u -> v`` just found blocked",
-whose actions are ``u``'s others (or, at a dead end, the retry), so the MDP charges the
-detour from ``u`` instead of a cheap retry. Only edges with ``persistent > 0`` get such
-states (two at most per edge), and with none the MDP is the plain one over the nodes. From
-an extra state a persistent failure of a second edge forgets the first (one blocked edge
-per node is remembered), a transient one keeps it.
-
-Value iteration starts from the Dijkstra shortest-path tree to the goal: ``-dist / speed``
-is the value with every edge open, a bound that the true value can only be below, so the
-first sweep is already the exact answer when every ``p == 1``. Edges with ``p == 0`` are
-treated as absent. Nodes that cannot reach the goal get a single masked self loop and are
-reported as unreachable (``expected_time == inf``, empty route).
-
-:class:`RouteEnv` is the same model as a gymnasium env (observation = the MDP state: a
-node, or a node just after finding one of its edges blocked; action = the neighbour slot),
-for learning the route policy from experience with
-:class:`mdp_planner.core.qlearning.QLearning`.
+In node ``u`` the action ``u -> v`` reaches ``v`` after ``length / nominal_speed`` s with
+the edge's success probability, else the robot is back at ``u`` having lost
+``failure_cost`` s. Rewards are negative times (:mod:`mdp_planner.core.mdp`'s
+convention), so ``-V[u]`` is the expected time [s] to the goal. :class:`RouteEnv` is the
+same model as a gymnasium env, for :class:`mdp_planner.core.qlearning.QLearning`.
 """
 
 from __future__ import annotations
@@ -47,6 +24,20 @@ SOLVERS = ('value_iteration', 'policy_iteration')
 
 class RouteMDP:
     """The route MDP of a roadmap toward one goal node.
+
+    States are the nodes; in ``u`` there is one action per incident edge (padded to the
+    maximum degree and masked), which gets through with probability ``p_uv``
+    (``success``); the goal is absorbing. A failure's blocker may be
+    transient (a person passing: back in ``u``, the robot may retry at once) or outlast
+    the visit (a shut door): a share ``persistent_uv`` of the failures leads to an extra
+    state "at ``u``, ``u -> v`` just found blocked" whose actions are ``u``'s others (at a
+    dead end, the retry), so the MDP charges the detour instead of a cheap retry. Only
+    edges with ``persistent > 0`` get such states (two at most per edge); from one, a
+    persistent failure of a second edge forgets the first, a transient one keeps it.
+    Edges with ``p == 0`` are absent; a node that cannot reach the goal gets a masked self
+    loop and is unreachable (``expected_time == inf``, empty route). Value iteration
+    starts from the Dijkstra values ``-dist / speed`` (every edge open: a bound the true
+    value can only be below), so its first sweep is exact when every ``p == 1``.
 
     Parameters
     ----------

@@ -1,11 +1,9 @@
 """map_node: serves the map, the keepout mask and the probabilistic roadmap (all latched).
 
-Publishes ``map`` and ``keepout_mask`` (nav_msgs/OccupancyGrid) and ``roadmap``
-(visualization_msgs/MarkerArray, DESIGN.md's contract), reliable + transient_local so a
-subscriber that starts later still gets them. Changing ``yaml_filename`` at runtime loads
-and publishes the new map; a file that cannot be loaded is rejected with the reason (in
-the set-parameters result and in the log) and the old map stays. The roadmap is rebuilt
-off the executor thread after every map change and every change of a roadmap parameter.
+``map``, ``keepout_mask`` (nav_msgs/OccupancyGrid) and ``roadmap``
+(visualization_msgs/MarkerArray, DESIGN.md's contract) are reliable + transient_local. A
+new ``yaml_filename`` that cannot be loaded is rejected with the reason and the old map
+stays; the roadmap is rebuilt off the executor thread after every map or roadmap change.
 """
 
 from __future__ import annotations

@@ -1,9 +1,8 @@
 """Declared, described, range-checked ROS parameters that are applied all-or-nothing.
 
-Every node lists its parameters as :class:`Param` specs. :class:`ParameterSet` declares
-them with a ``ParameterDescriptor`` (description, range), validates every set request in
-an on-set callback (a bad value is rejected with a reason, nothing is half-applied) and
-then tells the node which names changed, so runtime reconfiguration has an effect.
+Every node lists its parameters as :class:`Param` specs; :class:`ParameterSet` declares
+them with a ``ParameterDescriptor`` (description, range), rejects a bad set request with
+a reason (nothing half-applied) and tells the node which names changed.
 """
 
 from __future__ import annotations

@@ -1,15 +1,9 @@
 """planner_node: global plans on the roadmap (or the grid), published latched on ``plan``.
 
-Subscribes ``map``, ``roadmap``, ``keepout_mask`` (latched), ``odom`` (start; falls back
-to ``initialpose``, then to the ``start`` parameter) and ``goal_pose``. Every goal is
-attached to the roadmap, searched (``algorithm``), optionally smoothed (``smoothing``)
-and published as a nav_msgs/Path in the map frame, each pose facing along the path and
-the last one carrying the goal's orientation. A new goal, map, roadmap, keepout mask or
-parameter set triggers a replan; an identical plan is never published twice. Bad input
-(outside the map, in an obstacle beyond ``goal_tolerance``, unreachable, NaN, wrong
-frame) logs an error and publishes an empty Path. Until a roadmap arrives the node plans
-on the 8-connected grid, so a goal is never refused for lack of a roadmap.
-All conversion and planning runs in one worker thread; callbacks only hand messages over.
+Subscribes ``map``, ``roadmap``, ``keepout_mask`` (latched), ``odom`` and ``goal_pose``;
+publishes a nav_msgs/Path in the map frame, or an empty one with a logged error for a
+goal it cannot plan to. All planning runs in one worker thread; callbacks only hand
+messages over.
 """
 
 from __future__ import annotations
@@ -94,7 +88,16 @@ def _decimal_resolution(grid: OccupancyGrid) -> OccupancyGrid:
 
 
 class PlannerNode(Node):
-    """Plan from the robot to each goal and publish the plan (latched)."""
+    """Plan from the robot to each goal and publish the plan (latched).
+
+    The start is ``odom`` (else ``initialpose``, else the ``start`` parameter). Every goal
+    is attached to the roadmap, searched (``algorithm``), optionally smoothed
+    (``smoothing``); each pose faces along the path, the last one carries the goal's
+    orientation. A new goal, map, roadmap, keepout mask or parameter set replans; an
+    identical plan is never published twice. Bad input (outside the map, in an obstacle
+    beyond ``goal_tolerance``, unreachable, NaN, wrong frame) logs an error and publishes
+    an empty Path. Until a roadmap arrives it plans on the 8-connected grid.
+    """
 
     def __init__(self, **kwargs):
         super().__init__('planner_node', **kwargs)

@@ -1,12 +1,7 @@
 """Spinning nodes: the ``main`` every node executable shares, and nodes side by side.
 
 Several nodes in one process each get a single-threaded executor on a thread of their
-own (as ``component_container_isolated`` does). rclpy's MultiThreadedExecutor is the
-obvious choice but a poor one here: its dispatching thread stays busy in Python and
-starves the other threads of the interpreter, and sim_node's stepping thread fell to a
-tenth of its pace on 2 cores. An idle SingleThreadedExecutor waits in rcl with the
-interpreter released, and a slow callback (a plan, a value iteration) delays only its
-own node.
+own, as ``component_container_isolated`` does (:class:`IsolatedExecutors` says why).
 """
 
 from __future__ import annotations
@@ -32,7 +27,14 @@ def spin_node(node_class, args=None):
 
 
 class IsolatedExecutors:
-    """One SingleThreadedExecutor per node, each spinning on its own daemon thread."""
+    """One SingleThreadedExecutor per node, each spinning on its own daemon thread.
+
+    rclpy's MultiThreadedExecutor is the obvious choice but a poor one here: its
+    dispatching thread stays busy in Python and starves the other threads of the
+    interpreter (sim_node's stepping thread fell to a tenth of its pace on 2 cores). An
+    idle SingleThreadedExecutor waits in rcl with the interpreter released, and a slow
+    callback (a plan, a value iteration) delays only its own node.
+    """
 
     def __init__(self, nodes):
         self._spinners = []
