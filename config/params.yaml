@@ -49,6 +49,15 @@ decision_node:
     scan_min_hits: 3         # returns needed near an edge
     node_reached_distance: 0.3  # [m] the robot is at a roadmap node this close
     switch_margin: 0.1       # hysteresis: a new route must save more than 10 %
+    max_evidence: 500.0      # cap on the evidence per edge beyond the prior (sets p_min)
+    max_iterations: 100000   # value / policy iteration sweep limit
+    resolve_belief_change: 0.02  # re-solve when an edge belief has moved this much
+    q_learning_steps: 20000  # solver q_learning: env steps per re-solve
+    q_learning_rate: 0.3     # Q-learning step size alpha
+    q_exploration_initial_eps: 0.3  # epsilon-greedy rate at the start of each re-solve ...
+    q_exploration_final_eps: 0.05   # ... decaying linearly to this ...
+    q_exploration_fraction: 0.5     # ... over this share of q_learning_steps
+    seed: 0                  # Q-learning agent seed
 
 controller_node:
   ros__parameters:

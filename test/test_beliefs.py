@@ -5,8 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from mdp_planner.core.beliefs import (EdgeBeliefs, blocked_edges, check_scan,
-                                      point_segment_distance, scan_points)
+from mdp_planner.core.beliefs import EdgeBeliefs, blocked_edges, check_scan, scan_points
 
 
 def test_prior_and_updates():
@@ -146,21 +145,6 @@ def test_scan_points_are_in_the_map_frame():
                       angle_increment=math.pi / 2, range_min=0.12, range_max=3.5)
     # Beam 0 looks along the robot's heading (+y), beam 2 backwards (-y).
     np.testing.assert_allclose(pts, [[1.0, 3.0], [1.0, 0.0]], atol=1e-12)
-
-
-def test_point_segment_distance_matches_brute_force():
-    rng = np.random.default_rng(0)
-    pts = rng.uniform(-3, 3, (20, 2))
-    a, b = rng.uniform(-3, 3, (15, 2)), rng.uniform(-3, 3, (15, 2))
-    got = point_segment_distance(pts, a, b)
-    t = np.linspace(0.0, 1.0, 20001)
-    for e in range(15):
-        line = a[e] + t[:, None] * (b[e] - a[e])
-        brute = np.linalg.norm(pts[:, None, :] - line[None], axis=2).min(axis=1)
-        np.testing.assert_allclose(got[:, e], brute, atol=1e-3)
-    # A degenerate segment is a point.
-    assert point_segment_distance([[1.0, 1.0]], [[0, 0]], [[0, 0]])[0, 0] == pytest.approx(
-        math.sqrt(2))
 
 
 def test_obstacle_across_an_edge_blocks_it_and_a_wall_beside_it_does_not():

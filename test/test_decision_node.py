@@ -10,19 +10,12 @@ from nav_msgs.msg import Odometry, Path
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import String
+from test_decider import EDGES, INC, N_BEAMS, NODES, PLAN, blocker_scan, border_scan
 from visualization_msgs.msg import MarkerArray
 
 from mdp_planner.nodes.conversions import (msg_to_points, path_to_msg, roadmap_to_markers,
                                            yaw_to_quaternion)
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
-
-# Start 0 and goal 3 on a straight corridor 0-1-2-3; a detour 0-4-5-3 about 19 % longer.
-NODES = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [1.0, 0.8], [2.0, 0.8]])
-EDGES = np.array([[0, 1], [1, 2], [2, 3], [0, 4], [4, 5], [3, 5]])
-# The planner's smoothed plan: its interior point is not a roadmap node.
-PLAN = np.array([[0.0, 0.0], [1.5, 0.0], [3.0, 0.0]])
-N_BEAMS = 360
-INC = 2 * math.pi / N_BEAMS
 
 
 class Harness:
@@ -70,16 +63,6 @@ class Harness:
 
     def spin_until(self, predicate, timeout=10.0):
         return spin_until(self.executor, predicate, timeout)
-
-
-def blocker_scan(x=0.5, half_width=0.1):
-    """Ranges seen from (0, 0) facing +x with a thin box across y in [-w, w] at ``x``."""
-    angles = np.arange(N_BEAMS) * INC
-    ranges = np.full(N_BEAMS, np.inf)
-    ahead = np.cos(angles) > 0
-    hit = ahead & (np.abs(x * np.tan(angles)) <= half_width)
-    ranges[hit] = x / np.cos(angles[hit])
-    return ranges
 
 
 def start_world(executor, **params):
@@ -145,7 +128,7 @@ def test_route_follows_the_plan_then_detours_round_a_blocked_edge(world):
     assert status['expected_time_to_goal'] == pytest.approx(
         (2 * math.hypot(1.0, 0.8) + 1.0) / 0.22 + 3 * 0.05 / 0.95 * 10.0, rel=1e-6)
     # The obstacle is on edge 0-1 only; the detour's edges keep their prior.
-    mean = h.decision.beliefs.mean
+    mean = h.decision.decider.beliefs.mean
     assert mean[0] < 0.5 and np.all(mean[1:] == pytest.approx(0.95))
 
 
@@ -216,7 +199,7 @@ def test_edge_beliefs_mark_every_edge_and_redden_the_blocked_one(world):
     # Marker arrays are rate-limited (one a second): wait for the next one.
     assert h.spin_until(reddened, timeout=5.0)
     colours = edge_colours(h.beliefs[-1])
-    belief = h.decision.beliefs.mean[h.decision._edge_index(0, 1)]
+    belief = h.decision.decider.beliefs.mean[h.decision.decider.edge_index(0, 1)]
     assert colours[(0, 1)][1] == pytest.approx(belief, abs=1e-3)
     assert colours[(0, 1)][1] < 0.5
     for edge, (r, g) in colours.items():
@@ -227,7 +210,8 @@ def test_edge_beliefs_mark_every_edge_and_redden_the_blocked_one(world):
     assert h.status[-1]['blocked_beliefs'] == [pytest.approx(belief, abs=0.01)]
 
 
-def test_switch_margin_holds_the_plan_until_the_detour_is_that_much_faster(world):
+def test_a_switch_margin_set_at_run_time_takes_effect(world):
+    # The hysteresis itself is test_decider's; here the parameter reaches the decider.
     h = world
     node = h.decision
     assert node.set_parameters([Parameter('switch_margin', value=10.0)])[0].successful
@@ -235,31 +219,11 @@ def test_switch_margin_holds_the_plan_until_the_detour_is_that_much_faster(world
     assert h.spin_until(lambda: h.routes and len(h.routes[-1].poses) == len(PLAN))
     block_edge_0_1(h, 20)
     assert h.spin_until(lambda: h.status and h.status[-1]['blocked_edges'] == [[0, 1]])
-
-    def margin_applied(margin):
-        return lambda: node.chooser.margin == margin
-
-    # A parameter change re-solves, so the MDP now holds every scan's evidence (small
-    # belief moves alone wait for resolve_belief_change).
-    assert node.set_parameters([Parameter('switch_margin', value=9.0)])[0].successful
-    assert h.spin_until(margin_applied(9.0))
-    h.spin_until(lambda: False, timeout=0.6)
     # Believed blocked, and the detour is faster, but not 10 times: the plan is kept.
+    assert node.decider.settings.switch_margin == 10.0
     assert h.status[-1]['following'] == 'plan'
     np.testing.assert_allclose(route_points(h), PLAN, atol=1e-9)
-    mdp = node.route_mdp
-    ratio = mdp.route_time([0, 1, 2, 3]) / mdp.route_time([0, 4, 5, 3])
-    assert h.status[-1]['expected_time_to_goal'] == pytest.approx(mdp.route_time([0, 1, 2, 3]))
-    assert 1.5 < ratio < 10.0
-
-    # Just above the ratio: still the plan. Just below: the detour.
-    high = ratio - 1.0 + 0.1
-    assert node.set_parameters([Parameter('switch_margin', value=high)])[0].successful
-    assert h.spin_until(margin_applied(high))
-    h.spin_until(lambda: False, timeout=0.6)
-    assert node.chooser.mode == 'plan' and h.status[-1]['following'] == 'plan'
-    low = ratio - 1.0 - 0.1
-    assert node.set_parameters([Parameter('switch_margin', value=low)])[0].successful
+    assert node.set_parameters([Parameter('switch_margin', value=0.0)])[0].successful
     assert h.spin_until(lambda: h.status[-1]['following'] == 'roadmap', timeout=5.0)
     assert h.status[-1]['route_nodes'] == [0, 4, 5, 3]
     assert h.spin_until(lambda: len(h.routes[-1].poses) == 4)
@@ -293,28 +257,28 @@ def test_garbage_scans_are_ignored_with_a_warning(world, capfd):
             h.spin_until(lambda: False, timeout=0.02)
     # A blocker scan whose angle fields disagree with its length is garbage too.
     h.publish_scan(blocker_scan(), angle_max=math.pi)
-    assert h.spin_until(lambda: h.decision.rejected_scans >= 13)
+    assert h.spin_until(lambda: h.decision.decider.rejected_scans >= 13)
     h.spin_until(lambda: False, timeout=0.5)
-    np.testing.assert_allclose(h.decision.beliefs.mean, 0.95)
+    np.testing.assert_allclose(h.decision.decider.beliefs.mean, 0.95)
     np.testing.assert_allclose(route_points(h), PLAN, atol=1e-9)
     assert 'ignoring garbage scan' in capfd.readouterr().err
     # Legal scans with a few inf / NaN beams and nothing near an edge change nothing either.
     ranges = np.full(N_BEAMS, 3.0)
     ranges[::3], ranges[1::7] = np.inf, np.nan
-    before = h.decision.rejected_scans
+    before = h.decision.decider.rejected_scans
     h.publish_scan(ranges)
     h.spin_until(lambda: False, timeout=0.5)
-    assert h.decision.rejected_scans == before
-    np.testing.assert_allclose(h.decision.beliefs.mean, 0.95)
+    assert h.decision.decider.rejected_scans == before
+    np.testing.assert_allclose(h.decision.decider.beliefs.mean, 0.95)
 
 
 def test_traversing_an_edge_raises_its_belief(world):
     h = world
     h.publish_odom(0.0, 0.0, 0.0)
-    assert h.spin_until(lambda: h.decision.reached_node == 0)
+    assert h.spin_until(lambda: h.decision.decider.reached_node == 0)
     h.publish_odom(1.0, 0.05, 0.0)
-    assert h.spin_until(lambda: h.decision.reached_node == 1)
-    assert h.decision.beliefs.mean[0] > 0.95
+    assert h.spin_until(lambda: h.decision.decider.reached_node == 1)
+    assert h.decision.decider.beliefs.mean[0] > 0.95
     assert h.spin_until(lambda: h.status and h.status[-1]['current_node'] == 1)
 
 
@@ -345,15 +309,6 @@ def test_parameter_file_section_loads(ros):
         node.destroy_node()
 
 
-def border_scan():
-    """From (0, 0) facing +x: returns on the line y = -0.1 (the map's lower border)."""
-    angles = np.arange(N_BEAMS) * INC
-    ranges = np.full(N_BEAMS, np.inf)
-    down = (np.sin(angles) < -0.09) & (np.cos(angles) > 0.09)
-    ranges[down] = 0.1 / -np.sin(angles[down])
-    return ranges
-
-
 def test_map_walls_are_not_blockers(world):
     from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 
@@ -365,14 +320,14 @@ def test_map_walls_are_not_blockers(world):
     grid = OccupancyGrid(np.zeros((28, 80), dtype=np.int8), 0.05, (-0.5, -0.1, 0.0))
     map_pub = h.node.create_publisher(OccupancyGridMsg, 'map', LATCHED)
     map_pub.publish(grid_to_msg(grid, 'map', h.stamp()))
-    assert h.spin_until(lambda: h.decision.mapped is not None)
+    assert h.spin_until(lambda: h.decision.decider.mapped is not None)
     h.publish_odom(0.0, 0.0, 0.0)
     assert h.spin_until(lambda: h.routes and len(h.routes[-1].poses) == len(PLAN))
     for _ in range(15):
         h.publish_scan(border_scan())
         h.spin_until(lambda: False, timeout=0.05)
     h.spin_until(lambda: False, timeout=0.3)
-    np.testing.assert_allclose(h.decision.beliefs.mean, 0.95)
+    np.testing.assert_allclose(h.decision.decider.beliefs.mean, 0.95)
     np.testing.assert_allclose(route_points(h), PLAN, atol=1e-9)
     # A real blocker on the corridor is still seen (its returns off the border count).
     for _ in range(100):
@@ -381,4 +336,4 @@ def test_map_walls_are_not_blockers(world):
         if h.status and h.status[-1]['following'] == 'roadmap':
             break
     assert h.spin_until(lambda: h.status[-1]['following'] == 'roadmap', timeout=5.0)
-    assert h.decision.beliefs.mean[0] < 0.95
+    assert h.decision.decider.beliefs.mean[0] < 0.95

@@ -2,7 +2,8 @@
 
 import numpy as np
 import pytest
-from test_decision_node import N_BEAMS, PLAN, blocker_scan, start_world
+from test_decider import PLAN, blocker_scan, far_scan
+from test_decision_node import start_world
 
 
 @pytest.fixture
@@ -10,26 +11,19 @@ def harness(executor):
     return start_world(executor)
 
 
-def far_scan():
-    """One return 0.2 m ahead, nothing else: a legal scan that shows no edge blocked."""
-    ranges = np.full(N_BEAMS, np.inf)
-    ranges[0] = 0.2
-    return ranges
-
-
 def test_a_second_sighting_after_leaving_counts_again(harness):
     h = harness
     node = h.decision
     h.publish_odom(0.0, 0.0, 0.0)
     assert h.spin_until(lambda: h.routes and len(h.routes[-1].poses) == len(PLAN))
-    e = node._edge_index(0, 1)
-    beta0 = node.beliefs.beta0[e]
+    e = node.decider.edge_index(0, 1)
+    beta0 = node.decider.beliefs.beta0[e]
     # 20 scans of the box across edge 0-1, at a sensor's pace: one sighting.
     for _ in range(20):
         h.publish_scan(blocker_scan())
         h.spin_until(lambda: False, timeout=0.05)
-    assert h.spin_until(lambda: node.beliefs.current[e] >= 10.0)
-    b = node.beliefs
+    assert h.spin_until(lambda: node.decider.beliefs.current[e] >= 10.0)
+    b = node.decider.beliefs
     assert b.sighting[e] and b.beta[e] == pytest.approx(beta0 + 1.0, abs=1e-3)
     assert b.mean[e] < 0.5 < b.rate[e]
     np.testing.assert_allclose(np.delete(b.mean, e), 0.95)
@@ -38,21 +32,22 @@ def test_a_second_sighting_after_leaving_counts_again(harness):
     h.publish_odom(5.0, 0.0, 0.0)
     h.spin_until(lambda: False, timeout=0.2)
     h.publish_scan(far_scan())
-    assert h.spin_until(lambda: not node.beliefs.sighting[e])
-    b = node.beliefs
+    assert h.spin_until(lambda: not node.decider.beliefs.sighting[e])
+    b = node.decider.beliefs
     assert b.persistent[e] and b.current[e] == 0.0
     assert b.beta[e] == pytest.approx(beta0 + 1.0, abs=1e-3)
     assert b.mean[e] == pytest.approx(9.5 / 11.0, abs=1e-3)
     # The route MDP now plans a failure there as lasting the visit.
-    assert h.spin_until(lambda: node.route_mdp is not None and node.route_mdp.persistent[e])
-    assert node.route_mdp.n_states > len(node.roadmap.nodes)
+    decider = node.decider
+    assert h.spin_until(lambda: decider.route_mdp is not None and decider.route_mdp.persistent[e])
+    assert node.decider.route_mdp.n_states > len(node.decider.roadmap.nodes)
     # Back in front of it, seen shut again: a second failed approach.
     h.publish_odom(0.0, 0.0, 0.0)
     h.spin_until(lambda: False, timeout=0.2)
     for _ in range(20):
         h.publish_scan(blocker_scan())
         h.spin_until(lambda: False, timeout=0.05)
-    assert h.spin_until(lambda: node.beliefs.current[e] >= 10.0)
-    assert node.beliefs.beta[e] == pytest.approx(beta0 + 2.0, abs=1e-3)
+    assert h.spin_until(lambda: node.decider.beliefs.current[e] >= 10.0)
+    assert node.decider.beliefs.beta[e] == pytest.approx(beta0 + 2.0, abs=1e-3)
     assert h.spin_until(lambda: h.status and h.status[-1]['following'] == 'roadmap')
     assert [0, 1] in h.status[-1]['blocked_edges']

@@ -34,6 +34,8 @@ from typing import Optional
 
 import numpy as np
 
+from mdp_planner.core.polyline import point_segment_distance
+
 
 class EdgeBeliefs:
     """Beta beliefs over the success probability of every roadmap edge.
@@ -252,19 +254,6 @@ class MappedObstacles:
         cells = np.floor(c[inside]).astype(np.int64)
         out[inside] = self.near[cells[:, 1], cells[:, 0]]
         return out
-
-
-def point_segment_distance(points, a, b) -> np.ndarray:
-    """(H, E) distance [m] from each point (H, 2) to each segment ``a[e] -> b[e]`` (E, 2)."""
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
-    d = np.asarray(b, dtype=np.float64).reshape(-1, 2) - a
-    dd = np.einsum('ij,ij->i', d, d)
-    rel = points[:, None, :] - a[None, :, :]
-    t = np.einsum('hej,ej->he', rel, d) / np.where(dd > 0.0, dd, 1.0)
-    t = np.clip(t, 0.0, 1.0)
-    diff = rel - t[..., None] * d[None, :, :]
-    return np.sqrt(np.einsum('hej,hej->he', diff, diff))
 
 
 def blocked_edges(points, nodes, edges, distance: float, min_hits: int = 3,

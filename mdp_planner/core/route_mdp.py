@@ -19,7 +19,7 @@ from scipy.sparse import csgraph
 from mdp_planner.core.mdp import MDP, Solution, policy_iteration, value_iteration
 
 NOMINAL_SPEED = 0.22   # [m/s] TurtleBot3 Burger top speed
-SOLVERS = ('value_iteration', 'policy_iteration')
+METHODS = ('value_iteration', 'policy_iteration')   # what RouteMDP.solve runs
 
 
 class RouteMDP:
@@ -218,7 +218,7 @@ class RouteMDP:
             sol = policy_iteration(self.mdp, policy0=self._initial_policy(),
                                    max_iter=max_iter, method='direct')
         else:
-            raise ValueError(f'method must be one of {SOLVERS}, got {method!r}')
+            raise ValueError(f'method must be one of {METHODS}, got {method!r}')
         self.solution = sol
         self.set_policy(sol.policy, sol.V)
         return sol
