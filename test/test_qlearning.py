@@ -1,6 +1,5 @@
 """Tabular Q-learning: Taxi-v4 to the optimal policy, the SB3-style API, route envs."""
 
-import time
 
 import gymnasium as gym
 import numpy as np
@@ -46,10 +45,9 @@ def test_taxi_reaches_the_optimal_policy_within_600_episodes():
     mdp, n = toy_text_mdp(env, gamma=0.99)
     optimal = value_iteration(mdp, tol=1e-9).policy[:n]
     agent = taxi_agent(seed=0)
-    t0 = time.perf_counter()
+    # Episodes, not seconds: the training time is benchmarks/decision.py's to measure.
     agent.learn(60_000, callback=stop_after_episodes(600))
-    elapsed = time.perf_counter() - t0
-    assert agent.num_episodes <= 600 and elapsed < 10.0
+    assert agent.num_episodes <= 600
     best = greedy_returns(env, lambda s: int(optimal[s]), EVAL_SEEDS)
     learned = greedy_returns(env, lambda s: agent.predict(s)[0], EVAL_SEEDS)
     assert learned.mean() == pytest.approx(best.mean(), abs=1e-12)
