@@ -17,15 +17,15 @@ Three parts, each a table, all written to ``benchmarks/results/decision.json``
 3. Decision quality on a graph-level simulator of a two-corridor world (no physics): the
    short corridor (20 m) has a door, seen from 12 m in, that is shut with probability q
    in each trial; the long corridor is 21 m. Mean time to goal of Dijkstra that replans
-   when it meets the shut door, of always taking the long corridor, of the decision_node's
-   rule (Beta beliefs carried across back-to-back trials, route MDP, hysteresis; the very
-   same core code), and of an oracle that knows the door in advance. The door is shut
-   independently in each trial, so no policy without foresight beats the better of the
-   two fixed ones (always short with replanning = Dijkstra, always long): MDP / oracle
-   splits into that floor over the oracle (the cost of not knowing the door) and the MDP
-   over the floor (the cost of learning q from what the robot sees). The configuration of
-   config/params.yaml's decision_node section (belief_half_life, blocked_cost) is always
-   among the rows, marked ``*``.
+   when it meets the shut door, of always taking the long corridor, of decision_node's
+   decision layer (the shipped :class:`mdp_planner.core.decider.Decider` with the settings
+   of config/params.yaml, fed the robot's poses and scans at the roadmap nodes; beliefs
+   carried across back-to-back trials), and of an oracle that knows the door in advance.
+   The door is shut independently in each trial, so no policy without foresight beats the
+   better of the two fixed ones (always short with replanning = Dijkstra, always long):
+   MDP / oracle splits into that floor over the oracle (the cost of not knowing the door)
+   and the MDP over the floor (the cost of learning q from what the robot sees). Rows vary
+   belief_half_life and blocked_cost; the shipped pair is always among them, marked ``*``.
 
 Run: ``.venv/bin/python benchmarks/decision.py [--quick] [--part vi|taxi|routes]``.
 """
@@ -33,6 +33,7 @@ Run: ``.venv/bin/python benchmarks/decision.py [--quick] [--part vi|taxi|routes]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -372,29 +373,27 @@ def print_taxi(result):
 SPEED = 0.22             # [m/s]
 SCAN_PERIOD = 0.1        # [s] sim_node scans at 10 Hz
 BLOCKED_COST = 100.0     # [s] ~ 12 m in, 12 m back and the 1 m longer corridor at 0.22 m/s
-NODE_DEFAULTS = dict(prior=0.95, strength=10.0, max_evidence=500.0, scan_evidence=1.0,
-                     traverse_evidence=1.0, margin=0.1, half_life=3600.0)
-# NODE_DEFAULTS key -> decision_node parameter in config/params.yaml
-NODE_PARAMS = dict(prior='prior_success', strength='prior_strength',
-                   max_evidence='max_evidence', scan_evidence='scan_evidence',
-                   traverse_evidence='traverse_evidence', margin='switch_margin',
-                   half_life='belief_half_life')
 PARAMS_FILE = ROOT / 'config' / 'params.yaml'
+N_BEAMS = 360            # LDS-01-like lidar: 1 degree a beam, 0.12 - 3.5 m
+RANGE_MIN, RANGE_MAX = 0.12, 3.5    # [m]
+DOOR_AHEAD, DOOR_HALF_WIDTH = 1.0, 0.5   # [m] the shut door, seen from the viewpoint
+
+
+def shipped_settings():
+    """decision_node's settings in config/params.yaml (its section over the shared one)."""
+    import yaml
+
+    from mdp_planner.core.decider import DeciderSettings
+    doc = yaml.safe_load(PARAMS_FILE.read_text())
+    values = dict(doc.get('/**', {}).get('ros__parameters', {}))
+    values.update(doc['decision_node']['ros__parameters'])
+    return DeciderSettings.from_dict(values)
 
 
 def shipped_config():
-    """The shipped decision_node half-life and blocked_cost, from config/params.yaml.
-
-    ``differ`` lists any other parameter there that the simulated agent (NODE_DEFAULTS)
-    does not share, as ``name: (agent's, file's)``.
-    """
-    import yaml
-    section = yaml.safe_load(PARAMS_FILE.read_text())['decision_node']['ros__parameters']
-    differ = {name: (NODE_DEFAULTS[key], section[name]) for key, name in NODE_PARAMS.items()
-              if key != 'half_life' and name in section
-              and float(section[name]) != NODE_DEFAULTS[key]}
-    return {'half_life': float(section['belief_half_life']),
-            'blocked_cost': float(section['blocked_cost']), 'differ': differ}
+    """The shipped decision_node half-life [s] and blocked_cost [s], from params.yaml."""
+    s = shipped_settings()
+    return {'half_life': float(s.belief_half_life), 'blocked_cost': float(s.blocked_cost)}
 
 
 def corridor_world():
@@ -455,72 +454,92 @@ class CorridorSim:
         return self.open_plan.route_time(mdp.shortest_route(self.start))
 
 
-class BeliefAgent:
-    """decision_node's rule on the graph: Beta beliefs, route MDP (VI), RouteChooser.
+def clear_scan():
+    """One return, 1 m to the robot's left and off every edge: a scan that blocks nothing."""
+    ranges = np.full(N_BEAMS, np.inf)
+    ranges[N_BEAMS // 4] = 1.0
+    return ranges
 
-    As in the node, the door seen shut is one sighting: one failed approach for the
-    long-run belief however many scans it is in view, the scans only lowering the belief
-    that it opens while the robot is there; the sighting ends when the robot drives off
-    to a node away from the door, which marks the door's blockages as outlasting a visit
-    (``persistent``: the MDP then plans a failed try there as a detour).
+
+def door_scan():
+    """The shut door across the corridor ``DOOR_AHEAD`` in front of the robot."""
+    angles = np.arange(N_BEAMS) * (2.0 * np.pi / N_BEAMS)
+    ranges = np.full(N_BEAMS, np.inf)
+    hit = (np.cos(angles) > 0.0) & (np.abs(DOOR_AHEAD * np.tan(angles)) <= DOOR_HALF_WIDTH)
+    ranges[hit] = DOOR_AHEAD / np.cos(angles[hit])
+    return ranges
+
+
+class DeciderAgent:
+    """The shipped decision layer (:class:`~mdp_planner.core.decider.Decider`) on the graph.
+
+    The robot is at roadmap nodes: at each arrival the decider gets the pose and a scan
+    that blocks nothing (out of range of a sighted edge, it ends the sighting); in front
+    of the shut door the controller holds, facing it, and the decider gets one door scan
+    per SCAN_PERIOD until it chooses another route. Each trial starts with a new plan
+    (the roadmap's shortest route), as when a goal is sent.
     """
 
-    def __init__(self, sim, half_life, blocked_cost=BLOCKED_COST, **kw):
-        from mdp_planner.core.beliefs import EdgeBeliefs
-        from mdp_planner.core.route_mdp import RouteChooser
-        cfg = dict(NODE_DEFAULTS, half_life=half_life, **kw)
-        self.sim, self.cfg, self.blocked_cost = sim, cfg, blocked_cost
-        self.beliefs = EdgeBeliefs(cfg['prior'], n_edges=sim.rm.n_edges,
-                                   strength=cfg['strength'], half_life=half_life,
-                                   max_evidence=cfg['max_evidence'])
-        self.chooser = RouteChooser(cfg['margin'])
-        self.V = None
-        self.solves = 0
+    def __init__(self, sim, settings):
+        from mdp_planner.core.decider import Decider
+        self.sim = sim
+        self.decider = Decider(settings)
+        self.decider.step(0.0, roadmap=(sim.rm.nodes, sim.rm.edges))
+        assert self.decider.edge_index(1, 2) == sim.door
+        self.plan = sim.rm.nodes[sim.open_plan.shortest_route(sim.start)]
+
+    def _step(self, now, node, ranges, facing=None, **inputs):
+        """The decider at ``node`` (facing node ``facing``); returns the next node."""
+        from mdp_planner.core.decider import Scan
+        nodes = self.sim.rm.nodes
+        d = nodes[facing] - nodes[node] if facing is not None else (1.0, 0.0)
+        pose = np.array([*nodes[node], np.arctan2(d[1], d[0])])
+        scan = Scan(pose, ranges, 0.0, 2.0 * np.pi / N_BEAMS, RANGE_MIN, RANGE_MAX)
+        route = self.decider.step(now, pose=pose, scans=[scan], **inputs).status['route_nodes']
+        if node == self.sim.goal:
+            return node
+        if len(route) < 2:
+            raise RuntimeError(f'no route from node {node}')
+        return int(route[1])
 
     def trial(self, shut, clock):
-        from mdp_planner.core.route_mdp import RouteMDP
-        sim, b, cfg = self.sim, self.beliefs, self.cfg
-        plan_nodes = set(sim.open_plan.shortest_route(sim.start).tolist())
+        """Drive one trial from ``clock`` [s]; returns (time [s], tried the door, waited [s])."""
+        sim = self.sim
         c, t, tried, waited = sim.start, 0.0, False, 0.0
-        self.chooser.reset()
+        nxt = self._step(clock, c, clear_scan(), plan=self.plan)
         while c != sim.goal:
-            now = clock + t
-            b.relax(now)
-            mdp = RouteMDP(sim.rm, sim.goal, success=b.mean, nominal_speed=SPEED,
-                           failure_cost=self.blocked_cost,
-                           persistent=b.lasting())
-            mdp.solve(V0=self.V)
-            self.V, self.solves = mdp.V, self.solves + 1
-            route = self.chooser.update(mdp, c, doubted=b.doubted(),
-                                        near_plan=c in plan_nodes)
-            e = sim.edge(c, route[1])
+            e = sim.edge(c, nxt)
             tried |= e == sim.door
             if shut and e == sim.door:
-                # In front of the shut door the controller holds and scans it.
-                b.see_blocked([e], cfg['scan_evidence'], now)
                 t += SCAN_PERIOD
                 waited += SCAN_PERIOD
                 if waited > 3600.0:
                     raise RuntimeError('the agent waits at the door for ever')
+                nxt = self._step(clock + t, c, door_scan(), facing=nxt)
                 continue
             t += sim.edge_time[e]
-            c = int(route[1])
-            b.observe_open([e], cfg['traverse_evidence'], clock + t)
-            # Off to a node away from a sighted edge: it was still shut when left.
-            b.end_sighting([s for s in b.sighted() if c not in sim.rm.edges[s]])
+            c = nxt
+            nxt = self._step(clock + t, c, clear_scan())
         return t, tried, waited
 
 
 def run_routes(q, trials, half_life, blocked_cost=BLOCKED_COST, seed=0):
-    """One shut-probability ``q``: the three strategies on the same seeded trials."""
+    """One shut-probability ``q``: the strategies on the same seeded trials.
+
+    The decider runs with the shipped settings but ``half_life`` [s] and
+    ``blocked_cost`` [s].
+    """
     sim = CorridorSim()
     rng = np.random.default_rng(seed)
     shut = rng.random(trials) < q
-    agent = BeliefAgent(sim, half_life, blocked_cost=blocked_cost)
+    settings = dataclasses.replace(shipped_settings(), belief_half_life=half_life,
+                                   blocked_cost=blocked_cost)
+    agent = DeciderAgent(sim, settings)
+    beliefs = agent.decider.beliefs
     clock, times, tried, waits, door_belief = 0.0, [], [], [], []
     for s in shut:
-        agent.beliefs.relax(clock)
-        door_belief.append(float(agent.beliefs.mean[sim.door]))
+        beliefs.relax(clock)
+        door_belief.append(float(beliefs.mean[sim.door]))
         t, tr, w = agent.trial(bool(s), clock)
         clock += t                      # trials back to back
         times.append(t)
@@ -545,7 +564,7 @@ def run_routes(q, trials, half_life, blocked_cost=BLOCKED_COST, seed=0):
             'mdp_faster_than_dijkstra': float(1.0 - m.mean() / d.mean()),
             'tried_short': float(np.mean(tried)), 'mean_wait_at_door': float(np.mean(waits)),
             'mean_door_belief': float(np.mean(door_belief)),
-            'final_door_belief': float(agent.beliefs.mean[sim.door]),
+            'final_door_belief': float(beliefs.mean[sim.door]),
             'sim_hours': clock / 3600.0}
 
 
@@ -559,8 +578,7 @@ def part_routes(qs, trials, configs):
             rows.append(run_routes(q, trials, h, f))
         except RuntimeError as exc:
             rows.append({'q': q, 'half_life': h, 'blocked_cost': f, 'error': str(exc)})
-        rows[-1]['shipped'] = (h, f) == (shipped['half_life'], shipped['blocked_cost']) \
-            and not shipped['differ']
+        rows[-1]['shipped'] = (h, f) == (shipped['half_life'], shipped['blocked_cost'])
     return rows
 
 
@@ -573,9 +591,6 @@ def print_routes(rows, shipped=None):
     print(f'* = the shipped decision_node configuration (config/params.yaml: belief_half_life '
           f'{shipped["half_life"]:.0f} s, blocked_cost {shipped["blocked_cost"]:.0f} s)'
           + ('' if ran else '; not among these rows'))
-    if shipped['differ']:
-        print('  (no row is marked: the simulated agent differs from params.yaml in '
-              + ', '.join(f'{k} {a} vs {b}' for k, (a, b) in shipped['differ'].items()) + ')')
     head = (f'  {"half-life s":>11} {"fail s":>6} {"q":>4} | {"Dijkstra":>8} {"long":>6} '
             f'{"MDP":>7} {"oracle":>7} | '
             f'{"MDP/oracle":>10} {"blind/orc":>9} {"MDP/blind":>9} {"vs Dijkstra":>11} | '
@@ -644,7 +659,8 @@ def main(argv=None):
         configs += [c for c in [(shipped['half_life'], shipped['blocked_cost'])]
                     if c not in configs]
         results['routes'] = part_routes([0.0, 0.2, 0.5, 0.8], trials, configs)
-        results['routes_shipped_config'] = shipped
+        results['routes_shipped_config'] = dict(shipped,
+                                                settings=dataclasses.asdict(shipped_settings()))
         print_routes(results['routes'], shipped)
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists() and args.part != 'all':
