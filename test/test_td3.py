@@ -1,5 +1,6 @@
-"""TD3: learning on Pendulum, the three tricks on tiny networks, persistence, shipped model."""
+"""TD3: Pendulum learning, the three tricks, fused step vs autograd, persistence, shipped model."""
 
+import copy
 import math
 from pathlib import Path
 
@@ -8,8 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from mdp_planner.core.td3 import (TD3, ModelLoadError, NormalActionNoise, ReplayBuffer,
+from mdp_planner.core.replay_buffer import ReplayBuffer
+from mdp_planner.core.td3 import (TD3, ModelLoadError, NormalActionNoise, autograd_update,
                                   evaluate_policy)
+from mdp_planner.core.td3_kernel import FusedUpdate
 
 MODEL = Path(__file__).resolve().parents[1] / 'mdp_planner' / 'models' / \
     'local_controller_td3.pt'
@@ -169,42 +172,72 @@ def test_policy_delay_and_polyak_update():
         actor, critic = new_actor, new_critic
 
 
+def batch_and_target(model, seed=1):
+    """A replay batch and its TD3 target: the arguments of one gradient step."""
+    obs, act, rew, nobs, term = model.replay_buffer.sample(32, np.random.default_rng(seed))
+    return obs, act, model.target_q(rew, nobs, term)
+
+
+def nets_and_optimizers(model):
+    return model.actor, model.critic, model.actor_optimizer, model.critic_optimizer
+
+
+def test_fused_update_matches_autograd():
+    """The hand-written step leaves the parameters and gradients autograd's step leaves.
+
+    Same start, same batches, 7 steps of each, the actor step every second one. The
+    gradients are compared as well, because Adam's step does not see a gradient's scale.
+    """
+    fast, spec = tiny(), tiny()
+    fill(fast)
+    start = {'actor': flat(fast.actor), 'critic': flat(fast.critic)}
+    assert torch.equal(start['actor'], flat(spec.actor))
+    assert torch.equal(start['critic'], flat(spec.critic))
+    kernel = FusedUpdate()
+    for step in range(7):
+        obs, act, target = batch_and_target(fast, seed=step)
+        kernel(*nets_and_optimizers(fast), obs, act, target, step % 2 == 1)
+        autograd_update(*nets_and_optimizers(spec), obs, act, target, step % 2 == 1)
+    # The last step was the critic's alone: its gradients are the critic loss's only.
+    for net in ('actor', 'critic'):
+        got, want = flat(getattr(fast, net)), flat(getattr(spec, net))
+        assert not torch.equal(got, start[net]), f'{net} did not learn'
+        assert torch.allclose(got, want, rtol=1e-5, atol=1e-6), \
+            f'{net}: max difference {(got - want).abs().max().item():.3g}'
+        for p, q in zip(getattr(fast, net).parameters(), getattr(spec, net).parameters()):
+            assert torch.allclose(p.grad, q.grad, rtol=1e-5, atol=1e-7), net
+
+
+def test_agent_learns_alike_with_either_step():
+    """``TD3(autograd=True)`` runs the same algorithm: same networks and targets after 6."""
+    fast, spec = tiny(policy_delay=2), tiny(policy_delay=2, autograd=True)
+    start = flat(fast.actor_target)
+    for model in (fast, spec):
+        fill(model)
+        for _ in range(6):
+            model._train_step()
+    for net in ('actor', 'critic', 'actor_target', 'critic_target'):
+        assert torch.allclose(flat(getattr(fast, net)), flat(getattr(spec, net)),
+                              rtol=1e-5, atol=1e-6), net
+    assert not torch.equal(flat(fast.actor_target), start), 'the targets did not move'
+
+
 def test_actor_step_leaves_critic_gradients_alone():
-    """The actor's loss flows through Q1 to the action only, not into the critic."""
+    """The fused actor step flows through Q1 to the action only, not into the critic.
+
+    After a step with the actor update, the critics' gradients are those of the critic
+    loss alone; autograd's actor backward would have added its own.
+    """
     model = tiny(policy_delay=1)
     fill(model)
-    model._train_step()
-    assert all(p.grad is None or p.grad.abs().sum() > 0 for p in model.actor.parameters())
-    obs = torch.randn(5, model.obs_dim)
-    model.critic.zero_grad(set_to_none=True)
-    (-model.critic.q1(obs, model.actor(obs), detach=True).mean()).backward()
-    assert all(p.grad is None for p in model.critic.parameters())
-    assert all(p.grad is not None for p in model.actor.parameters())
-
-
-def test_update_gradients_are_autograds():
-    """The hand-written backward pass of the update gives autograd's gradients, bit for bit."""
-    model = tiny()
-    fill(model)
-    obs, act, rew, nobs, term = model.replay_buffer.sample(32, np.random.default_rng(1))
-    target = model.target_q(rew, nobs, term)
-    q1, q2 = model.critic(obs, act)
+    obs, act, target = batch_and_target(model)
+    reference = copy.deepcopy(model.critic)
+    q1, q2 = reference(obs, act)
     ((q1 - target).square().mean() + (q2 - target).square().mean()).backward()
-    model.actor.zero_grad(set_to_none=True)
-    (-model.critic.q1(obs, model.actor(obs), detach=True).mean()).backward()
-    expected = [p.grad.clone() for p in (*model.critic.parameters(), *model.actor.parameters())]
-    with torch.no_grad():
-        x = torch.cat([obs, act], dim=1)
-        for q_net in model.critic.q_nets:
-            q = q_net.train_forward(x)
-            q_net.train_backward(x, (q - target).mul_(2.0 / 32))
-        x = torch.cat([obs, model.actor.train_forward(obs)], dim=1)
-        q = model.critic.q_nets[0].train_forward(x)
-        grad_x = model.critic.q_nets[0].train_backward(x, torch.full_like(q, -1.0 / 32),
-                                                       weight_grads=False, input_grad=True)
-        model.actor.train_backward(obs, grad_x[:, model.obs_dim:])
-    got = [p.grad for p in (*model.critic.parameters(), *model.actor.parameters())]
-    assert all(torch.equal(g, e) for g, e in zip(got, expected))
+    FusedUpdate()(*nets_and_optimizers(model), obs, act, target, update_actor=True)
+    for got, want in zip(model.critic.parameters(), reference.parameters()):
+        assert torch.allclose(got.grad, want.grad, rtol=1e-5, atol=1e-7)
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.actor.parameters())
 
 
 def test_update_restores_the_subnormal_mode():
@@ -306,6 +339,33 @@ def test_bad_model_files_give_clear_errors(tmp_path):
 
 
 # ---------------------------------------------------------------------- shipped model
+def nav_obs(sectors, distance, bearing, v, omega):
+    """A LocalNavEnv observation: lidar sectors, target distance and bearing, velocities."""
+    return np.array([*sectors, distance, math.cos(bearing), math.sin(bearing), v, omega],
+                    np.float32)
+
+
+def test_shipped_model_gives_the_recorded_actions():
+    """The shipped file loads into today's code and acts as it did when it was recorded.
+
+    Recorded before the agent, kernel and replay buffer were split into three modules.
+    """
+    free = np.ones(24)
+    blocked = free.copy()
+    blocked[[22, 23, 0, 1, 2]] = 0.1
+    mixed = 0.4 + 0.6 * np.abs(np.sin(np.arange(24) / 3.0))
+    obs = np.stack([nav_obs(free, 0.8, 0.0, 0.5, 0.0),
+                    nav_obs(free, 0.5, math.pi / 2, 0.0, 0.0),
+                    nav_obs(blocked, 1.0, 0.0, 0.8, 0.0),
+                    nav_obs(mixed, 0.3, -3 * math.pi / 4, 0.2, -0.3),
+                    nav_obs(mixed, 0.05, 0.2, 0.6, 0.1)])
+    recorded = [[1.0, 0.5654387474060059], [-0.9999966621398926, 0.9999814033508301],
+                [0.9618180990219116, -0.030257582664489746], [-1.0, -1.0],
+                [1.0, 0.446911096572876]]
+    action, _ = TD3.load(str(MODEL)).predict(obs)
+    assert np.allclose(action, recorded, rtol=0.0, atol=1e-5), action.tolist()
+
+
 def test_shipped_model_reaches_targets():
     from mdp_planner.tools.train import OBS_CONFIG, evaluate_navigation, make_env
     assert MODEL.stat().st_size < 2 * 1024 * 1024

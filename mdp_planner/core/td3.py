@@ -1,29 +1,16 @@
-"""TD3, Twin Delayed DDPG (Fujimoto, van Hoof & Meger 2018, arXiv:1802.09477), CleanRL-style.
+"""TD3, Twin Delayed DDPG (Fujimoto, van Hoof & Meger, ICML 2018), in the style of CleanRL.
 
-The whole algorithm is in :meth:`TD3._train_step`:
-
-1. twin critics, the smaller of the two target values in the Bellman target (clipped double Q);
-2. target policy smoothing: clipped Gaussian noise on the target action;
-3. delayed policy updates: the actor and both target networks move every ``policy_delay``
-   critic updates, the targets by Polyak averaging with rate ``tau``.
-
-Exploration adds Gaussian noise to the actor's action. The interface follows
-stable-baselines3 (``TD3(env, ...)``, ``learn``, ``predict``, ``save``, ``TD3.load``) so
-that swapping in SB3 for a comparison is one line. Speed on a CPU comes from a fused twin
-critic (both critics in one module; (in, out) weight layout, plain GEMMs), the replay
-buffer's numpy arrays shared with torch without copies, fused Adam and a single
-``_foreach_lerp_`` for the Polyak update, no critic weight gradients in the actor step,
-and a hand-written backward pass into preallocated buffers instead of autograd (the same
-kernels, so the same numbers, without the graph; :class:`MLP`).
-
-Actions are kept in [-1, 1] inside the agent (actor, noise, replay buffer) and scaled to
-the environment's Box bounds only when they are sent to the environment.
+The actor, the twin critics and the agent; :meth:`TD3._train_step` is the whole
+algorithm (clipped double Q, target policy smoothing, delayed actor update, soft target
+update) and :func:`autograd_update` its gradient step in plain autograd; learn() runs the
+same step differentiated by hand (:mod:`.td3_kernel`), from a :mod:`.replay_buffer`.
+The interface is stable-baselines3's: ``TD3(env, ...)``, ``learn``, ``predict``, ``save``,
+``TD3.load``. Actions are in [-1, 1] inside the agent, scaled to the env's Box when sent.
 """
 
 from __future__ import annotations
 
 import collections
-import contextlib
 import math
 import os
 import tempfile
@@ -34,6 +21,10 @@ import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
+import torch.nn.functional as F
+
+from mdp_planner.core.replay_buffer import ReplayBuffer
+from mdp_planner.core.td3_kernel import FusedUpdate, subnormals_flushed
 
 FORMAT = 'mdp_planner.td3'
 FORMAT_VERSION = 1
@@ -62,65 +53,12 @@ class NormalActionNoise:
         return f'NormalActionNoise(mean={self.mean.tolist()}, sigma={self.sigma.tolist()})'
 
 
-class ReplayBuffer:
-    """Fixed-size ring buffer of transitions in preallocated float32 numpy arrays.
-
-    The torch views share memory with the arrays, so a sampled batch is one gather per
-    field and no conversion. ``terminated`` (not ``truncated``) is stored: a time-limit
-    end still bootstraps from the next observation.
-    """
-
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int):
-        self.capacity = int(capacity)
-        self.obs = np.zeros((self.capacity, obs_dim), dtype=np.float32)
-        self.next_obs = np.zeros((self.capacity, obs_dim), dtype=np.float32)
-        self.actions = np.zeros((self.capacity, act_dim), dtype=np.float32)
-        self.rewards = np.zeros((self.capacity, 1), dtype=np.float32)
-        self.terminated = np.zeros((self.capacity, 1), dtype=np.float32)
-        self._fields = (self.obs, self.actions, self.rewards, self.next_obs, self.terminated)
-        self._tensors = tuple(torch.from_numpy(a) for a in self._fields)
-        self.pos = 0
-        self.size = 0
-
-    def __len__(self):
-        return self.size
-
-    def add(self, obs, next_obs, action, reward: float, terminated: bool):
-        """Store one transition, overwriting the oldest when full."""
-        i = self.pos
-        self.obs[i] = obs
-        self.next_obs[i] = next_obs
-        self.actions[i] = action
-        self.rewards[i, 0] = reward
-        self.terminated[i, 0] = terminated
-        self.pos = (i + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
-
-    def sample(self, batch_size: int, rng: np.random.Generator):
-        """``(obs, actions, rewards, next_obs, terminated)`` tensors of ``batch_size`` rows."""
-        idx = torch.from_numpy(rng.integers(0, self.size, size=batch_size))
-        return tuple(t.index_select(0, idx) for t in self._tensors)
-
-    def state_dict(self) -> dict:
-        """The stored transitions (only the filled rows) and the write position."""
-        n = self.size
-        return {'capacity': self.capacity, 'pos': self.pos, 'size': n,
-                'fields': [torch.from_numpy(a[:n].copy()) for a in self._fields]}
-
-    def load_state_dict(self, state: dict):
-        """Restore from :meth:`state_dict` (the capacity must match)."""
-        if int(state['capacity']) != self.capacity:
-            raise ValueError(f"replay buffer capacity {state['capacity']} != {self.capacity}")
-        n = int(state['size'])
-        for a, t in zip(self._fields, state['fields']):
-            a[:n] = t.numpy()
-        self.pos, self.size = int(state['pos']), n
-
-
+# ---------------------------------------------------------------------- networks
 class Dense(nn.Module):
-    """Affine layer y = x W + b, W stored (in, out), initialised exactly like ``nn.Linear``.
+    """Affine layer y = x W + b, initialised exactly like ``nn.Linear``.
 
-    ``detach=True`` in :meth:`forward` uses the weights as constants (no weight gradients).
+    W is stored (in, out), so forward and backward are plain GEMMs (saved models use this
+    layout).
     """
 
     def __init__(self, n_in: int, n_out: int):
@@ -129,91 +67,25 @@ class Dense(nn.Module):
         self.weight = nn.Parameter(ref.weight.detach().t().contiguous())
         self.bias = nn.Parameter(ref.bias.detach().clone())
 
-    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
-        if detach:
-            return torch.addmm(self.bias.detach(), x, self.weight.detach())
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.addmm(self.bias, x, self.weight)
 
 
-def _relu_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    """dL/dz from dL/dy for y = relu(z), in place in ``grad`` (autograd's own kernel)."""
-    return torch.ops.aten.threshold_backward.grad_input(grad, out, 0, grad_input=grad)
-
-
 class MLP(nn.Module):
-    """Dense layers of ``sizes`` with ReLU between them (no activation after the last).
-
-    ``forward(x, detach=True)`` treats the weights as constants: gradients flow to the
-    input only, which is all the actor update needs from the critic.
-
-    :meth:`train_forward` and :meth:`train_backward` are the same network for the update
-    step, without autograd: the backward pass is written out (dW = x^T g, db = sum g,
-    dx = g W^T, ReLU mask), activations and gradients go to buffers allocated once per
-    batch size, weight gradients straight into ``.grad``. They call the kernels autograd
-    calls, in the same layouts, so an update is bitwise the one autograd computes, with
-    no graph to build and no tensors to allocate.
-    """
+    """Dense layers of ``sizes`` with ReLU between them (no activation after the last)."""
 
     def __init__(self, sizes: Sequence[int]):
         super().__init__()
-        self.layers = nn.ModuleList(Dense(sizes[i], sizes[i + 1])
-                                    for i in range(len(sizes) - 1))
-        self._scratch = {}  # (batch rows, device) -> (layer outputs, input gradients)
+        self.layers = nn.ModuleList(Dense(n_in, n_out)
+                                    for n_in, n_out in zip(sizes[:-1], sizes[1:]))
 
-    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
-            x = layer(x, detach)
+            x = layer(x)
             if i < last:
                 x = torch.relu_(x)  # in place: the matmul's backward needs its inputs only
         return x
-
-    def _scratch_for(self, n: int):
-        key = (n, self.layers[0].weight.device)
-        if key not in self._scratch:
-            w = [layer.weight for layer in self.layers]
-            self._scratch[key] = ([x.new_empty(n, x.shape[1]) for x in w],
-                                  [x.new_empty(n, x.shape[0]) for x in w])
-        return self._scratch[key]
-
-    def train_forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Forward pass (call under no_grad) keeping every layer's output for the backward.
-
-        Returns the last layer's output buffer; it is overwritten by the next call.
-        """
-        outs, _ = self._scratch_for(x.shape[0])
-        last = len(self.layers) - 1
-        for i, layer in enumerate(self.layers):
-            torch.addmm(layer.bias, x, layer.weight, out=outs[i])
-            if i < last:
-                outs[i].relu_()
-            x = outs[i]
-        return x
-
-    def train_backward(self, x: torch.Tensor, grad: torch.Tensor, weight_grads: bool = True,
-                       input_grad: bool = False) -> Optional[torch.Tensor]:
-        """Backpropagate ``grad`` = dL/d(output) of the last :meth:`train_forward` on ``x``.
-
-        Writes dL/dW and dL/db into the layers' ``.grad`` unless ``weight_grads`` is
-        False (the weights are constants, as the critic is in the actor step); returns
-        dL/dx when ``input_grad``.
-        """
-        outs, grads_in = self._scratch_for(x.shape[0])
-        for i in range(len(self.layers) - 1, -1, -1):
-            layer = self.layers[i]
-            layer_in = outs[i - 1] if i else x
-            if weight_grads:
-                if layer.weight.grad is None:
-                    layer.weight.grad = torch.empty_like(layer.weight)
-                    layer.bias.grad = torch.empty_like(layer.bias)
-                torch.mm(layer_in.t(), grad, out=layer.weight.grad)
-                torch.sum(grad, 0, out=layer.bias.grad)
-            if i == 0 and not input_grad:
-                return None
-            grad = torch.mm(grad, layer.weight.t(), out=grads_in[i])
-            if i:
-                grad = _relu_backward(grad, layer_in)
-        return grad
 
 
 class Actor(nn.Module):
@@ -225,15 +97,6 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.net(obs))
-
-    def train_forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """mu(s) without autograd, kept for :meth:`train_backward` (see :class:`MLP`)."""
-        return self.net.train_forward(obs).tanh_()
-
-    def train_backward(self, obs: torch.Tensor, grad: torch.Tensor):
-        """Actor weight gradients from dL/d(action) ``grad`` (tanh' = 1 - mu^2)."""
-        mu = self.net._scratch_for(obs.shape[0])[0][-1]
-        self.net.train_backward(obs, torch.ops.aten.tanh_backward(grad, mu))
 
 
 class TwinCritic(nn.Module):
@@ -248,36 +111,35 @@ class TwinCritic(nn.Module):
         x = torch.cat([obs, act], dim=1)
         return self.q_nets[0](x), self.q_nets[1](x)
 
-    def q1(self, obs: torch.Tensor, act: torch.Tensor, detach: bool = False) -> torch.Tensor:
-        """The first critic only, shape (B, 1).
-
-        ``detach=True`` treats the critic's weights as constants, so the actor's backward
-        pass computes gradients for the action only (not for the critic's weights).
-        """
-        return self.q_nets[0](torch.cat([obs, act], dim=1), detach)
+    def q1(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """The first critic only, shape (B, 1): the one the actor climbs."""
+        return self.q_nets[0](torch.cat([obs, act], dim=1))
 
 
-@contextlib.contextmanager
-def _subnormals_flushed(enabled: bool = True):
-    """Treat subnormal floats (below 1.2e-38) as zero on this thread (x86 FTZ/DAZ) inside.
+# ---------------------------------------------------------------------- gradient step
+def autograd_update(actor: Actor, critic: TwinCritic, actor_optimizer: torch.optim.Optimizer,
+                    critic_optimizer: torch.optim.Optimizer, obs: torch.Tensor,
+                    actions: torch.Tensor, target_q: torch.Tensor, update_actor: bool):
+    """One TD3 gradient step with torch autograd, the readable specification.
 
-    Early in training, gradient products of nearly dead units pass through subnormal
-    values, and an x86 core takes a slow path for each one: updates ran 1.2-1.6x slower
-    for thousands of steps on LunarLander. Flushing changes a result only where it would
-    have been subnormal. The previous mode is restored afterwards (a no-op where torch
-    cannot set it).
+    Critic: an optimiser step on MSE(Q1(s, a), y) + MSE(Q2(s, a), y), ``y = target_q``
+    (B, 1). Actor, when ``update_actor``: a step on -Q1(s, mu(s)).mean(). learn() runs
+    :class:`~mdp_planner.core.td3_kernel.FusedUpdate`, the same step differentiated by hand.
     """
-    if not enabled:
-        yield
-        return
-    was_on = torch.tensor(1e-39).item() == 0.0  # a subnormal constant reads 0 when on
-    torch.set_flush_denormal(True)
-    try:
-        yield
-    finally:
-        torch.set_flush_denormal(was_on)
+    with torch.enable_grad():
+        q1, q2 = critic(obs, actions)
+        critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
+        critic_optimizer.zero_grad()
+        critic_loss.backward()
+        critic_optimizer.step()
+        if update_actor:
+            actor_loss = -critic.q1(obs, actor(obs)).mean()
+            actor_optimizer.zero_grad()
+            actor_loss.backward()
+            actor_optimizer.step()
 
 
+# ---------------------------------------------------------------------- agent
 def _space_to_dict(space: gym.spaces.Box) -> dict:
     return {'low': torch.as_tensor(space.low).clone(), 'high': torch.as_tensor(space.high).clone(),
             'dtype': str(np.dtype(space.dtype))}
@@ -296,24 +158,34 @@ def _check_box(space, what: str) -> gym.spaces.Box:
 class TD3:
     """Twin Delayed DDPG for one gymnasium environment with 1-D Box observations and actions.
 
-    Arguments follow stable-baselines3's TD3 (one env step, one gradient step). ``net_arch``
-    is a list of hidden sizes for actor and critics, or ``{'pi': [...], 'qf': [...]}``.
-    ``action_noise`` is a :class:`NormalActionNoise`, a float (sigma of zero-mean noise)
-    or None. ``learning_rate`` may be a callable of the remaining progress (1 -> 0).
-    Acting and training run on ``device``; ``torch.set_num_threads`` is left to the caller.
-    ``flush_denormal`` computes the updates with subnormal floats flushed to zero (faster on
-    x86, see :func:`_subnormals_flushed`); False gives IEEE subnormals.
+    Arguments follow stable-baselines3's TD3 (one env step, one gradient step); the
+    comments on the signature name each one in the paper (its value there in brackets).
+    ``net_arch`` is a list of hidden sizes for actor and critics, or ``{'pi': [...],
+    'qf': [...]}``. ``action_noise`` is a :class:`NormalActionNoise`, a float (sigma of
+    zero-mean noise) or None. ``learning_rate`` may be a callable of the remaining progress
+    (1 -> 0). Acting and training run on ``device``; ``torch.set_num_threads`` is left to
+    the caller. ``flush_denormal`` computes the updates with subnormal floats flushed to
+    zero (faster on x86, see :func:`~mdp_planner.core.td3_kernel.subnormals_flushed`);
+    False gives IEEE subnormals. ``autograd=True`` runs :func:`autograd_update` instead of
+    :class:`~mdp_planner.core.td3_kernel.FusedUpdate` (same step, slower).
     """
 
-    def __init__(self, env: Optional[gym.Env], learning_rate: Union[float, Callable] = 1e-3,
-                 buffer_size: int = 1_000_000, learning_starts: int = 100,
-                 batch_size: int = 256, tau: float = 0.005, gamma: float = 0.99,
-                 policy_delay: int = 2, target_policy_noise: float = 0.2,
-                 target_noise_clip: float = 0.5,
-                 action_noise: Union[None, float, NormalActionNoise] = None,
-                 net_arch: Union[Sequence[int], dict] = (400, 300), seed: Optional[int] = None,
-                 device: str = 'cpu', observation_space: Optional[gym.spaces.Box] = None,
-                 action_space: Optional[gym.spaces.Box] = None, flush_denormal: bool = True):
+    def __init__(self, env: Optional[gym.Env],
+                 learning_rate: Union[float, Callable] = 1e-3,  # Adam step size (1e-3)
+                 buffer_size: int = 1_000_000,  # replay buffer capacity (1e6)
+                 learning_starts: int = 100,  # uniform random steps first (1e3 or 1e4)
+                 batch_size: int = 256,  # mini-batch N (100)
+                 tau: float = 0.005,  # soft target update rate tau (0.005)
+                 gamma: float = 0.99,  # discount gamma (0.99)
+                 policy_delay: int = 2,  # d: critic updates per actor update (2)
+                 target_policy_noise: float = 0.2,  # smoothing noise sigma~ (0.2)
+                 target_noise_clip: float = 0.5,  # smoothing noise clip c (0.5)
+                 action_noise: Union[None, float, NormalActionNoise] = None,  # N(0, 0.1)
+                 net_arch: Union[Sequence[int], dict] = (400, 300),  # hidden sizes (400, 300)
+                 seed: Optional[int] = None, device: str = 'cpu',
+                 observation_space: Optional[gym.spaces.Box] = None,
+                 action_space: Optional[gym.spaces.Box] = None, flush_denormal: bool = True,
+                 autograd: bool = False):
         if env is not None:
             observation_space, action_space = env.observation_space, env.action_space
         if observation_space is None or action_space is None:
@@ -342,6 +214,10 @@ class TD3:
                                                            % 2**31)
         self.device = torch.device(device)
         self.flush_denormal = bool(flush_denormal)
+        self.autograd = bool(autograd)
+        # The hand-written step exists for speed: without autograd's graph and allocations
+        # an update takes about 1.15x less CPU time (benchmarks/td3.py --parts update).
+        self._update = autograd_update if self.autograd else FusedUpdate()
 
         self.rng = np.random.default_rng(self.seed)
         self.torch_rng = torch.Generator(device=self.device).manual_seed(self.seed)
@@ -460,42 +336,26 @@ class TD3:
             return rew + self.gamma * (1.0 - term) * torch.minimum(next_q1, next_q2)
 
     def _train_step(self):
-        """One TD3 update from a replay batch (the three tricks are commented inline).
-
-        The losses are differentiated by hand (:meth:`MLP.train_backward`); the gradients
-        and the update are exactly those of ``loss.backward()`` and Adam.
-        """
+        """One TD3 update from a replay batch: Algorithm 1 of the paper, inner loop."""
         obs, act, rew, next_obs, term = self.replay_buffer.sample(self.batch_size, self.rng)
         if self.device.type != 'cpu':
             obs, act, rew, next_obs, term = (t.to(self.device, non_blocking=True)
                                              for t in (obs, act, rew, next_obs, term))
-        n = obs.shape[0]
-        with torch.no_grad(), _subnormals_flushed(self.flush_denormal):
-            # Clipped double Q with target policy smoothing (target_q, target_actions).
+        with subnormals_flushed(self.flush_denormal):
+            # Clipped double Q with target policy smoothing:
+            # y = r + gamma (1 - terminated) min(Q1', Q2')(s', mu'(s') + clip(eps, -c, c)).
             target_q = self.target_q(rew, next_obs, term)
-            # Critic loss: sum of the two critics' mean squared errors,
-            # sum_k mean((Q_k - y)^2); its gradient w.r.t. Q_k is 2 (Q_k - y) / n.
-            x = torch.cat([obs, act], dim=1)
-            for q_net in self.critic.q_nets:
-                q = q_net.train_forward(x)
-                q_net.train_backward(x, (q - target_q).mul_(2.0 / n))
-            self.critic_optimizer.step()
+            # Delayed policy update: the actor and the targets move once per policy_delay
+            # critic updates.
             self.n_updates += 1
-
-            # Delayed policy update: actor and targets move once per policy_delay critic steps.
-            if self.n_updates % self.policy_delay == 0:
-                # Actor loss -mean(Q1(s, mu(s))), gradient -1/n w.r.t. Q1. It flows through
-                # Q1 to the action only (the critic's weights are constants here).
-                mu = self.actor.train_forward(obs)
-                x = torch.cat([obs, mu], dim=1)
-                q1 = self.critic.q_nets[0]
-                q = q1.train_forward(x)
-                grad_x = q1.train_backward(x, torch.full_like(q, -1.0 / n),
-                                           weight_grads=False, input_grad=True)
-                self.actor.train_backward(obs, grad_x[:, self.obs_dim:])
-                self.actor_optimizer.step()
-                # Polyak averaging: target <- (1 - tau) target + tau online, one fused call.
-                torch._foreach_lerp_(self._target, self._online, self.tau)
+            update_actor = self.n_updates % self.policy_delay == 0
+            # Critic loss MSE(Q1, y) + MSE(Q2, y); actor loss -Q1(s, mu(s)).mean().
+            self._update(self.actor, self.critic, self.actor_optimizer, self.critic_optimizer,
+                         obs, act, target_q, update_actor)
+            if update_actor:
+                # Soft target update: target <- (1 - tau) target + tau online, one call.
+                with torch.no_grad():
+                    torch._foreach_lerp_(self._target, self._online, self.tau)
 
     def learn(self, total_timesteps: int, callback: Optional[Callable] = None,
               progress_bar: bool = True, reset_num_timesteps: bool = True,
