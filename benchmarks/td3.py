@@ -1,6 +1,6 @@
-"""TD3 benchmark: LunarLander return, training throughput vs stable-baselines3, local control.
+"""TD3 benchmark: LunarLander return, throughput vs stable-baselines3, update step, control.
 
-Three parts (``--parts``, default all):
+Four parts (``--parts``, default all):
 
 ``lunar``       our TD3 on gymnasium ``LunarLanderContinuous-v3`` with the rl-baselines3-zoo
                 TD3 settings (300k steps, gamma 0.98, buffer 200k, learning_starts 10k,
@@ -14,6 +14,9 @@ Three parts (``--parts``, default all):
                 passed learning_starts, windows of steps alternate between the two so that
                 a busy machine slows both alike; CPU time and wall time, as a ratio
                 (target >= 1.3x).
+``update``      milliseconds per TD3 update on the zoo networks, the fused hand-written
+                step that learn() runs against ``autograd_update`` (torch autograd), in
+                alternating windows on one agent (the two steps leave the same weights).
 ``nav``         the shipped controller (``mdp_planner/models/local_controller_td3.pt``)
                 against pure pursuit on 200 seeded ``LocalNavEnv`` episodes per difficulty,
                 seeds never used in training: success, collision, mean time to target.
@@ -42,7 +45,9 @@ RESULTS = ROOT / 'benchmarks' / 'results'
 RUNS = ROOT / 'runs'
 sys.path.insert(0, str(ROOT))
 
-from mdp_planner.core.td3 import TD3, NormalActionNoise, evaluate_policy  # noqa: E402
+from mdp_planner.core.td3 import (TD3, NormalActionNoise, autograd_update,  # noqa: E402
+                                  evaluate_policy)
+from mdp_planner.core.td3_kernel import FusedUpdate  # noqa: E402
 
 #: rl-baselines3-zoo hyperparams/td3.yml, LunarLanderContinuous (SB3 defaults for the rest).
 ZOO = dict(learning_rate=1e-3, buffer_size=200_000, learning_starts=10_000, batch_size=256,
@@ -247,6 +252,43 @@ def run_throughput(args) -> dict:
 
 
 # ---------------------------------------------------------------------- part 3
+def run_update(args) -> dict:
+    """Time one agent's updates, windows alternating between the fused and autograd step."""
+    updates = 200 if args.quick else 2_000
+    window = 50 if args.quick else 200
+    filled = 2_000
+    model = TD3(make_lunar(), action_noise=zoo_noise(), seed=args.seed,
+                **dict(ZOO, learning_starts=filled))
+    model.learn(filled, progress_bar=False)  # random steps only: fills the buffer
+    steps = {'fused': FusedUpdate(), 'autograd': autograd_update}
+    cpu = dict.fromkeys(steps, 0.0)
+    wall = dict.fromkeys(steps, 0.0)
+    for _ in range(2):  # warm-up: first-call allocations
+        for step in steps.values():
+            model._update = step
+            model._train_step()
+    for _ in range(0, updates, window):
+        for name, step in steps.items():
+            model._update = step
+            c0, w0 = time.process_time(), time.perf_counter()
+            for _ in range(window):
+                model._train_step()
+            cpu[name] += time.process_time() - c0
+            wall[name] += time.perf_counter() - w0
+    model._update = steps['fused']
+    out = {'updates_each': updates, 'window': window, 'batch_size': ZOO['batch_size'],
+           'net_arch': ZOO['net_arch'], 'torch_threads': torch.get_num_threads(),
+           'flush_denormal': model.flush_denormal,
+           **{f'{name}_ms_wall': 1e3 * wall[name] / updates for name in steps},
+           **{f'{name}_ms_cpu': 1e3 * cpu[name] / updates for name in steps},
+           'ratio_wall': wall['autograd'] / wall['fused'],
+           'ratio_cpu': cpu['autograd'] / cpu['fused']}
+    (RESULTS / ('td3_update' + ('_quick' if args.quick else '') + '.json')).write_text(
+        json.dumps(out, indent=2) + '\n')
+    return out
+
+
+# ---------------------------------------------------------------------- part 4
 NAV_SEED = 20_000_000  # benchmark episodes: seeds never used in training (train.py)
 
 
@@ -295,6 +337,16 @@ def table(results: dict) -> str:
                   f"  {'CPU time':14s}{r['ours_steps_per_s_cpu']:10.1f}"
                   f"{r['sb3_steps_per_s_cpu']:10.1f}{r['ratio_cpu']:7.2f}x  (target >= 1.3x)",
                   '']
+    if 'update' in results:
+        r = results['update']
+        lines += [f"TD3 update, ms each ({r['updates_each']} updates each, batch "
+                  f"{r['batch_size']}, net {r['net_arch']}, {r['torch_threads']} torch "
+                  f"thread(s))",
+                  f"  {'':14s}{'fused':>10s}{'autograd':>10s}{'ratio':>8s}",
+                  f"  {'wall time':14s}{r['fused_ms_wall']:10.2f}{r['autograd_ms_wall']:10.2f}"
+                  f"{r['ratio_wall']:7.2f}x",
+                  f"  {'CPU time':14s}{r['fused_ms_cpu']:10.2f}{r['autograd_ms_cpu']:10.2f}"
+                  f"{r['ratio_cpu']:7.2f}x", '']
     if 'nav' in results:
         r = results['nav']
         lines += [f"Route following on LocalNavEnv, {r['episodes']} seeded episodes per "
@@ -317,8 +369,8 @@ def main(argv=None):
     """Run the selected parts, print the table, write the JSON."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--quick', action='store_true', help='small configuration (minutes)')
-    p.add_argument('--parts', default='lunar,throughput,nav',
-                   help='comma-separated subset of lunar,throughput,nav')
+    p.add_argument('--parts', default='lunar,throughput,update,nav',
+                   help='comma-separated subset of lunar,throughput,update,nav')
     p.add_argument('--threads', type=int, default=1, help='torch threads for every part')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--lunar-steps', type=int, default=0, help='override the 300k steps')
@@ -335,6 +387,8 @@ def main(argv=None):
         results['lunar'] = run_lunar(args)
     if 'throughput' in parts:
         results['throughput'] = run_throughput(args)
+    if 'update' in parts:
+        results['update'] = run_update(args)
     if 'nav' in parts:
         results['nav'] = run_nav(args)
     # Merge into the results of earlier runs, so that one part can be re-run alone.
