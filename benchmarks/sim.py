@@ -46,8 +46,9 @@ RESULTS = ROOT / 'benchmarks' / 'results'
 MAPS = ROOT / 'config' / 'maps'
 sys.path.insert(0, str(ROOT))
 
+from mdp_planner.core.observation import command_to_action  # noqa: E402
 from mdp_planner.core.occupancy import OccupancyGrid  # noqa: E402
-from mdp_planner.sim.nav_env import LocalNavEnv, command_to_action  # noqa: E402
+from mdp_planner.sim.nav_env import LocalNavEnv  # noqa: E402
 from mdp_planner.sim.walls import GridWalls, grid_boxes, wall_mesh  # noqa: E402
 from mdp_planner.sim.world import World  # noqa: E402
 

@@ -1,13 +1,17 @@
-"""Where the package's data lives: the installed share directory or the source tree.
+"""Where the package's data lives (share directory or source tree), and its default scene.
 
-Under colcon (``ros2 run``) the files are in ``share/mdp_planner`` found through the ament
-index; in a pip editable install they are beside the source. Nothing here imports rclpy.
+Under colcon (``ros2 run``) config files are in ``share/mdp_planner`` found through the
+ament index; in a pip editable install they are beside the source. The learned models are
+package data beside this module. Nothing here imports rclpy.
 """
 
 from pathlib import Path
 
 PACKAGE = 'mdp_planner'
 SOURCE_ROOT = Path(__file__).resolve().parents[1]
+#: [m, m, rad] the robot's start on the embedded default map (free, facing +x); the
+#: default of sim_node's ``start_pose``, planner_node's ``start`` and the stack's --start
+DEFAULT_START_POSE = (-2.0, -0.5, 0.0)
 
 
 def share_dir() -> Path:
@@ -39,6 +43,6 @@ def default_params() -> Path:
     return config_path('params.yaml')
 
 
-def model_dir() -> Path:
-    """Directory of the shipped learned models (installed as package data)."""
-    return Path(__file__).resolve().parent / 'models'
+def shipped_model() -> Path:
+    """The shipped TD3 local controller (package data), what ``train`` writes by default."""
+    return Path(__file__).resolve().parent / 'models' / 'local_controller_td3.pt'

@@ -237,3 +237,43 @@ def test_missing_or_corrupt_model_falls_back_to_pure_pursuit(ros, executor, tmp_
     ctrl._scan, ctrl._vel = scan, (0.1, 0.2)
     v, omega = ctrl._td3_command((0.5, 0.1))
     assert 0.0 <= v <= 0.22 and abs(omega) <= 2.84
+
+
+def test_observation_equals_the_training_environment_s(ros, executor):
+    """Same scan, target and velocities: the node's vector is the training env's, bit for bit.
+
+    The node takes its observation settings from the shipped model's metadata and the
+    scan from a LaserScan as sim_node publishes it (float32 ranges, angles rebuilt from
+    angle_min and angle_increment); the env is train's RouteFollowEnv.
+    """
+    import array
+
+    from sensor_msgs.msg import LaserScan
+
+    from mdp_planner.core.pure_pursuit import to_robot_frame
+    from mdp_planner.tools.train import make_env
+    ctrl = make_controller(executor, sim_time=False)
+    assert ctrl.active == 'td3'
+    env = make_env('cluttered')
+    obs, _ = env.reset(seed=4)
+    lidar = env.nav.lidar
+    rng = np.random.default_rng(0)
+    moving = 0
+    for step in range(40):
+        world = env.nav.world
+        ranges = world.scan()
+        ctrl._scan = LaserScan(angle_min=float(lidar.angle_min),
+                               angle_increment=float(lidar.angle_increment),
+                               range_min=float(lidar.range_min),
+                               range_max=float(lidar.range_max),
+                               ranges=array.array('f', ranges.tobytes()))
+        ctrl._vel = (world.v, world.omega)
+        pose = (world.x, world.y, world.yaw)
+        target = env.tracker.point_at(env.tracker.progress + ctrl.params['lookahead'])
+        assert np.array_equal(ctrl.observation(to_robot_frame(target, pose)), obs), step
+        moving += abs(world.v) > 0.05 and abs(world.omega) > 0.05
+        obs, _, terminated, truncated, _ = env.step(rng.uniform([0.0, -1.0], [1.0, 1.0]))
+        if terminated or truncated:
+            break
+    assert step >= 10 and moving >= 5
+    assert ctrl.params['lookahead'] == env.lookahead == ctrl.obs_config.lookahead

@@ -1,4 +1,4 @@
-"""LocalNavEnv: env checkers, observation layout, reproducibility, episode ends, vector envs."""
+"""LocalNavEnv: env checkers, its observation, reproducibility, episode ends, vector envs."""
 
 import math
 import warnings
@@ -9,9 +9,10 @@ import pytest
 
 from conftest import DEFAULT_MAP
 from mdp_planner.core.occupancy import OccupancyGrid
-from mdp_planner.sim.nav_env import (DIFFICULTIES, LocalNavEnv, RewardConfig, action_to_command,
-                                     build_observation, command_to_action, lidar_sectors)
+from mdp_planner.core.observation import ObservationConfig, build_observation, command_to_action
+from mdp_planner.sim.nav_env import DIFFICULTIES, LocalNavEnv, RewardConfig
 from mdp_planner.sim.obstacles import KINDS, make_layout
+from mdp_planner.sim.world import RobotConfig
 
 
 def test_gymnasium_and_sb3_check_env():
@@ -23,40 +24,20 @@ def test_gymnasium_and_sb3_check_env():
         sb3_check_env(LocalNavEnv(), warn=True)
 
 
-def test_observation_layout():
-    angles = np.deg2rad(np.arange(360.0))
-    ranges = np.full(360, np.inf)
-    ranges[90] = 0.7  # on the left
-    ranges[0] = np.nan  # erroneous: ignored
-    ranges[180] = 0.0  # a driver's "no echo" below range_min: ignored
-    ranges[270] = 0.12  # right at range_min: a real, close return
-    obs = build_observation(ranges, angles, target_xy=(0.0, -2.0), v=0.11, omega=-2.84,
-                            range_min=0.12)
-    assert obs.shape == (29,) and obs.dtype == np.float32
-    sectors = obs[:24]
-    assert sectors[6] == pytest.approx(0.7 / 3.5)
-    assert sectors[18] == pytest.approx(0.12 / 3.5)
-    assert np.all(np.delete(sectors, [6, 18]) == 1.0)
-    assert obs[24] == pytest.approx(2.0 / 5.0)
-    assert obs[25] == pytest.approx(0.0, abs=1e-7) and obs[26] == pytest.approx(-1.0)
-    assert obs[27] == pytest.approx(0.5) and obs[28] == pytest.approx(-1.0)
-    # Sector 0 is centred on the heading: beams at -7 and +7 degrees both fall in it.
-    near = np.full(360, np.inf)
-    near[353] = 1.0
-    assert lidar_sectors(near, angles)[0] == pytest.approx(1.0 / 3.5)
-    near[353], near[8] = np.inf, 1.0
-    assert lidar_sectors(near, angles)[1] == pytest.approx(1.0 / 3.5)
-
-
-def test_action_mapping_round_trip():
-    assert action_to_command([-1.0, 0.0]) == (0.0, 0.0)
-    assert action_to_command([1.0, -1.0]) == pytest.approx((0.22, -2.84))
-    assert action_to_command([5.0, 5.0]) == pytest.approx((0.22, 2.84))
-    assert action_to_command([-1.0, 0.0], allow_reverse=True) == pytest.approx((-0.22, 0.0))
-    for reverse in (False, True):
-        a = np.array([0.3, -0.6], dtype=np.float32)
-        v, w = action_to_command(a, allow_reverse=reverse)
-        assert np.allclose(command_to_action(v, w, allow_reverse=reverse), a, atol=1e-6)
+def test_observation_is_the_contract_scaled_by_the_robot():
+    robot = RobotConfig(max_linear=0.5, max_angular=2.0)
+    env = LocalNavEnv(difficulty='empty', robot=robot, n_sectors=12, max_target_distance=4.0)
+    assert env.obs_config == ObservationConfig(n_sectors=12, max_target_distance=4.0,
+                                               max_linear=0.5, max_angular=2.0)
+    assert env.observation_space.shape == (17,)
+    obs, _ = env.reset(seed=1)
+    for _ in range(5):
+        obs, *_ = env.step(np.array([1.0, 0.5]))
+    w = env.world
+    want = build_observation(w.scan(), env.lidar.angles, env.target_in_robot_frame(), w.v,
+                             w.omega, env.obs_config, range_min=env.lidar.range_min)
+    assert np.array_equal(obs, want)
+    assert obs[-2] == pytest.approx(w.v / 0.5) and w.v > 0.1
 
 
 def rollout(env, seed, actions):

@@ -1,32 +1,17 @@
 """controller_node: follow the route with the TD3 actor (or pure pursuit), publish cmd_vel.
 
-Subscribes ``route`` (nav_msgs/Path, reliable; until a route has arrived the latched
-``plan`` is followed instead), ``odom`` (nav_msgs/Odometry) and ``scan``
-(sensor_msgs/LaserScan, sensor-data QoS). A timer at ``control_rate`` Hz (node clock,
-so sim time when ``use_sim_time`` is set) picks the point ``lookahead`` metres ahead of
-the robot on the path and publishes ``cmd_vel`` (geometry_msgs/Twist):
-
-- ``td3``: the shipped (or ``model_path``) actor on exactly the observation it was trained
-  with, :func:`mdp_planner.sim.nav_env.build_observation` of the scan, the lookahead
-  point and the odometry velocities;
-- ``pure_pursuit``: :class:`mdp_planner.core.pure_pursuit.PurePursuit`, also the fallback
-  (with a warning) when the model file is missing or unreadable.
-
-Velocities are clipped to ``max_linear_speed`` / ``max_angular_speed``; a scan reading
-closer than ``safety_distance`` in the direction of travel stops forward motion. The
-robot then recovers instead of waiting in front of the obstacle for ever: it backs off
-slowly (while nothing is that close behind it) and turns toward the path, and the next
-``recovery_distance`` metres of the path are tracked by pure pursuit on a short
-lookahead, so it threads back onto the path (a doorway it clipped, a corner it cut)
-instead of steering into the same obstacle again. The robot stops (one zero Twist, then
-silence) at the goal (within ``goal_tolerance``), on an empty path, when odometry is
-silent for ``odom_timeout`` s or is not finite.
+Follows ``route`` (the latched ``plan`` until a route arrives) with ``odom`` and ``scan``:
+at ``control_rate`` Hz it steers to the point ``lookahead`` ahead on the path, by the TD3
+actor on :mod:`mdp_planner.core.observation` (the contract it was trained on) or by pure
+pursuit (also the fallback when no model loads), and publishes ``cmd_vel``. A scan
+reading within ``safety_distance`` of the direction of travel turns forward motion into
+a slow back-off toward the path; it stops at the goal, on an empty path and on silent or
+non-finite odometry.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import time
 from typing import TYPE_CHECKING, Optional
 
@@ -37,21 +22,17 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import LaserScan
 
+from mdp_planner import package_paths
+from mdp_planner.core.observation import ObservationConfig, action_to_command, build_observation
 from mdp_planner.core.pure_pursuit import PathTracker, PurePursuit, to_robot_frame
 from mdp_planner.nodes.conversions import msg_to_points, pose_xy_yaw
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
 from mdp_planner.nodes.spin import spin_node
-from mdp_planner.sim.nav_env import SectorBinner, action_to_command, build_observation
 
 if TYPE_CHECKING:
     from mdp_planner.core.td3 import TD3
 
-SHIPPED_MODEL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                             'models', 'local_controller_td3.pt')
-#: Observation settings of a model whose metadata does not say (LocalNavEnv defaults).
-DEFAULT_OBS = dict(n_sectors=24, max_target_distance=5.0, lookahead=0.6, max_linear=0.22,
-                   max_angular=2.84, range_max=3.5)
 TRAVEL_CONE = math.radians(35.0)  # [rad] half-angle of the "direction of travel" for safety
 BODY_MARGIN = 0.02           # [m] beyond the footprint: a reading this close is a contact
 LOOKAHEAD_PER_CLEARANCE = 1.5  # pure pursuit looks ahead at most this times the clearance
@@ -59,10 +40,6 @@ RECOVERY_SPEED = 0.25        # backing-off speed as a fraction of max_linear_spe
 RECOVERY_TURN_GAIN = 1.5     # [1/s] turn rate per radian of bearing to the path, backing off
 WATCHDOG_PERIOD = 0.25       # [s wall] how often the wall-clock watchdog looks
 WATCHDOG_MIN_SILENCE = 1.0   # [s wall] odometry silence that always stops the robot
-
-
-def _stamp_s(stamp) -> float:
-    return stamp.sec + 1e-9 * stamp.nanosec
 
 
 class ControllerNode(Node):
@@ -103,7 +80,7 @@ class ControllerNode(Node):
                   low=0.01, high=60.0),
         ], on_change=self._on_params_changed)
         self.model: Optional[TD3] = None
-        self.obs_config = dict(DEFAULT_OBS)
+        self.obs_config = ObservationConfig()
         self.active = 'pure_pursuit'
         self._load_controller()
         self._pose = None  # (x, y, yaw) [m, m, rad]
@@ -151,22 +128,22 @@ class ControllerNode(Node):
         # torch is imported here, not at the top: a pure-pursuit stack starts ~2 s sooner
         # and ~200 MB lighter without it.
         from mdp_planner.core.td3 import TD3, ModelLoadError
-        path = self.params['model_path'].strip() or SHIPPED_MODEL
+        path = self.params['model_path'].strip() or str(package_paths.shipped_model())
         try:
             model = TD3.load(path)
         except ModelLoadError as exc:
             self.get_logger().warning(f'{exc}; falling back to pure pursuit')
             return
-        meta = dict(DEFAULT_OBS)
-        meta.update(getattr(model, 'metadata', {}).get('obs', {}))
-        expected = meta['n_sectors'] + 5
+        # The model file says how it was trained; older files fall back to the defaults.
+        config = ObservationConfig.from_dict(getattr(model, 'metadata', {}).get('obs'))
+        expected = config.size
         if model.obs_dim != expected or model.act_dim != 2:
             self.get_logger().warning(
                 f'{path}: the model takes {model.obs_dim} observations and {model.act_dim} '
                 f'actions, a local controller needs {expected} and 2; falling back to pure '
                 'pursuit')
             return
-        self.model, self.obs_config, self.active = model, meta, 'td3'
+        self.model, self.obs_config, self.active = model, config, 'td3'
         self.get_logger().info(f'controller: TD3 model {path} '
                                f"({model.metadata.get('steps', '?')} training steps)")
 
@@ -252,13 +229,13 @@ class ControllerNode(Node):
         """``(ranges, angles)`` of the current scan (angles robot frame, cached per layout)."""
         scan = self._scan
         ranges = np.asarray(scan.ranges, dtype=np.float64)
-        key = (len(ranges), scan.angle_min, scan.angle_increment, scan.range_min)
+        key = (len(ranges), scan.angle_min, scan.angle_increment, scan.range_min,
+               self.obs_config)  # a model reloaded with other sectors rebins
         if key != self._binner_key:
             angles = scan.angle_min + scan.angle_increment * np.arange(len(ranges))
             self._angles = angles
             self._off_heading = np.abs(np.angle(np.exp(1j * angles)))  # [rad], 0..pi
-            self._binner = SectorBinner(angles, self.obs_config['n_sectors'],
-                                        self.obs_config['range_max'], scan.range_min)
+            self._binner = self.obs_config.binner(angles, scan.range_min)
             self._binner_key = key
         return ranges, self._angles
 
@@ -272,15 +249,16 @@ class ControllerNode(Node):
         valid = np.isfinite(ranges) & (ranges >= self._scan.range_min)
         return ranges[valid], self._off_heading[valid]
 
-    def _td3_command(self, target_xy):
+    def observation(self, target_xy) -> np.ndarray:
+        """The TD3 observation of the current scan and velocities, ``target_xy`` [m] in base."""
         ranges, angles = self._scan_arrays()
+        return build_observation(ranges, angles, target_xy, self._vel[0], self._vel[1],
+                                 self.obs_config, binner=self._binner)
+
+    def _td3_command(self, target_xy):
+        action, _ = self.model.predict(self.observation(target_xy), deterministic=True)
         c = self.obs_config
-        obs = build_observation(ranges, angles, target_xy, self._vel[0], self._vel[1],
-                                max_linear=c['max_linear'], max_angular=c['max_angular'],
-                                max_target_distance=c['max_target_distance'],
-                                binner=self._binner)
-        action, _ = self.model.predict(obs, deterministic=True)
-        return action_to_command(action, c['max_linear'], c['max_angular'])
+        return action_to_command(action, c.max_linear, c.max_angular)
 
     def _obstacle_within(self, backward: bool = False) -> bool:
         """Motion forward (or ``backward``) would soon touch something the scan sees.

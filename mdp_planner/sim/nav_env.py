@@ -1,187 +1,43 @@
 """``LocalNavEnv``: a gymnasium environment for learning local control towards a target.
 
-The robot, lidar and motion are :class:`~mdp_planner.sim.world.World`'s (same
-kinematics, limits, contact handling and lidar geometry as ``sim_node``), run on the
-``planar`` geometry engine: exact numpy ray/box and circle/box queries on the same merged
-boxes, several times faster than pybullet's ``rayTestBatch`` here (``benchmarks/sim.py``);
-``engine='bullet'`` trains on pybullet instead. The physics step is 0.02 s by default
-(sim_node: 0.01 s); only the acceleration ramps are resolved more coarsely.
-
-On a robot, build the same observation from a LaserScan ``scan`` and odometry::
-
-    angles = scan.angle_min + scan.angle_increment * np.arange(len(scan.ranges))
-    binner = SectorBinner(angles, 24, scan.range_max, scan.range_min)  # once
-    obs = build_observation(scan.ranges, angles, target_in_base_frame, v, omega,
-                            binner=binner)
-
-Observation (float32, shape ``(n_sectors + 5,)``), built by :func:`build_observation`,
-which the controller node calls on a real LaserScan and odometry:
-
-====================  =========================================================  ========
-index                 meaning                                                    range
-====================  =========================================================  ========
-0 .. n-1              lidar sector k: min range of the beams whose angle lies     [0, 1]
-                      in [k w - w/2, k w + w/2), w = 2 pi / n, angle counter-
-                      clockwise from the robot's heading (sector 0 straight
-                      ahead, n/4 left, n/2 behind, 3n/4 right), divided by
-                      ``range_max``; no return (inf, NaN, or below
-                      ``range_min`` as a driver's invalid 0) reads 1
-n                     target distance / ``max_target_distance``, clipped         [0, 1]
-n+1, n+2              cos, sin of the target bearing (robot frame, x forward,    [-1, 1]
-                      y left; bearing 0 at zero distance)
-n+3                   linear velocity / ``max_linear``                           [-1, 1]
-n+4                   angular velocity / ``max_angular``                         [-1, 1]
-====================  =========================================================  ========
-
-Action: ``Box([-1, 1]^2)``, mapped by :func:`action_to_command`: ``omega = a1 *
-max_angular``; ``v = (a0 + 1) / 2 * max_linear`` (forward only) or, with
-``allow_reverse``, ``v = a0 * max_linear``. One step is ``control_dt`` s (10 Hz).
-
-Reward per step (weights in :class:`RewardConfig`)::
-
-    progress * (d_before - d_after)          # metres gained towards the target
-    + time                                   # a small cost per step
-    + proximity * max(0, 1 - c / safe)       # c: robot surface to nearest obstacle [m]
-    + goal       on reaching the target      # d <= goal_radius: terminated
-    + collision  on a contact                # the step was blocked: terminated
-
-Truncated after ``max_steps`` steps. ``info`` always carries ``is_success``,
-``collision``, ``distance`` [m] and ``kind`` (the layout).
-
-Scenes: ``difficulty`` one of ``empty``, ``cluttered``, ``corridors``, ``doors``
-(:mod:`mdp_planner.sim.obstacles`), ``mixed`` (uniform over those four) or
-``curriculum`` (``curriculum_level`` in [0, 1], settable at run time, e.g.
-``vec_env.set_attr('curriculum_level', 0.5)``, shifts the mix from empty to doors and
-raises clutter density and target distance); or a given ``grid`` (e.g. a real map).
-Start and target are drawn in free space with ``spawn_clearance``, in one connected
-component of the space the robot fits through, ``target_distance`` apart.
+The robot, lidar and motion are :class:`~mdp_planner.sim.world.World`'s (as in
+``sim_node``), on the ``planar`` numpy geometry engine by default. Observation and action
+are :mod:`mdp_planner.core.observation`'s, the contract ``controller_node`` runs on.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Optional
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from scipy import ndimage
 
+from mdp_planner.core.observation import (DEFAULT, ObservationConfig, action_to_command,
+                                          build_observation, observation_bounds)
 from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.sim.obstacles import KINDS, make_layout
 from mdp_planner.sim.world import LidarConfig, RobotConfig, World
 
-N_SECTORS = 24
-MAX_TARGET_DISTANCE = 5.0  # [m] target distance that reads 1 in the observation
-EXTRA = 5  # observation entries after the sectors
 DIFFICULTIES = KINDS + ('mixed', 'curriculum')
-INVALID_BELOW = 1e-3  # [m] a reading this far under range_min is a driver's "no echo"
-
-
-# ---------------------------------------------------------------------- observation
-class SectorBinner:
-    """Min-pool fixed beam angles into ``n_sectors`` normalised sectors (see module doc)."""
-
-    def __init__(self, angles: Sequence[float], n_sectors: int = N_SECTORS,
-                 range_max: float = 3.5, range_min: float = 0.0):
-        if n_sectors < 1:
-            raise ValueError(f'n_sectors must be >= 1, got {n_sectors}')
-        if not range_max > 0.0:
-            raise ValueError(f'range_max must be > 0 m, got {range_max}')
-        angles = np.asarray(angles, dtype=np.float64).ravel()
-        width = 2.0 * math.pi / n_sectors
-        sector = np.floor(np.mod(angles + width / 2.0, 2.0 * math.pi) / width).astype(np.int64)
-        sector = np.minimum(sector, n_sectors - 1)
-        self.n_sectors = n_sectors
-        self.range_max = float(range_max)
-        self.range_min = float(range_min)
-        self._order = np.argsort(sector, kind='stable')
-        counts = np.bincount(sector, minlength=n_sectors)
-        self._present = counts > 0
-        starts = np.cumsum(counts) - counts
-        self._starts = starts[self._present]
-        self.size = len(angles)
-
-    def __call__(self, ranges) -> np.ndarray:
-        """Normalised sector minima (n_sectors,) float32 in [0, 1] of one scan [m]."""
-        r = np.asarray(ranges, dtype=np.float64).ravel()
-        if len(r) != self.size:
-            raise ValueError(f'expected {self.size} ranges, got {len(r)}')
-        r = r[self._order]
-        bad = np.isnan(r) | (r < self.range_min - INVALID_BELOW)
-        r = np.where(bad, np.inf, r)
-        out = np.ones(self.n_sectors, dtype=np.float64)
-        if len(self._starts):
-            mins = np.minimum.reduceat(r, self._starts)
-            out[self._present] = np.minimum(mins, self.range_max) / self.range_max
-        return out.astype(np.float32)
-
-
-def lidar_sectors(ranges, angles, n_sectors: int = N_SECTORS, range_max: float = 3.5,
-                  range_min: float = 0.0) -> np.ndarray:
-    """Min-pooled, normalised lidar sectors (n_sectors,) float32 of one scan.
-
-    ``ranges`` [m] at ``angles`` [rad, robot frame]; layout and conventions as in the
-    module docstring. For a fixed beam layout, reuse a :class:`SectorBinner`.
-    """
-    return SectorBinner(angles, n_sectors, range_max, range_min)(ranges)
-
-
-def target_features(target_xy, max_target_distance: float = MAX_TARGET_DISTANCE):
-    """``(distance / max_target_distance clipped to 1, cos bearing, sin bearing)``.
-
-    ``target_xy`` is the target in the robot frame [m] (x forward, y left).
-    """
-    tx, ty = float(target_xy[0]), float(target_xy[1])
-    d = math.hypot(tx, ty)
-    if d < 1e-9:
-        return 0.0, 1.0, 0.0
-    return min(d / max_target_distance, 1.0), tx / d, ty / d
-
-
-def build_observation(ranges, angles, target_xy, v: float, omega: float,
-                      n_sectors: int = N_SECTORS, range_max: float = 3.5,
-                      range_min: float = 0.0, max_linear: float = 0.22,
-                      max_angular: float = 2.84,
-                      max_target_distance: float = MAX_TARGET_DISTANCE,
-                      binner: Optional[SectorBinner] = None) -> np.ndarray:
-    """The LocalNavEnv observation (n_sectors + 5,) float32 (layout: module docstring).
-
-    ``ranges`` [m] at ``angles`` [rad] (robot frame), ``target_xy`` [m] in the robot frame,
-    ``v`` [m/s] and ``omega`` [rad/s] the current velocities. Pass a ``binner`` built for
-    the same angles to skip rebuilding it.
-    """
-    if binner is None:
-        binner = SectorBinner(angles, n_sectors, range_max, range_min)
-    obs = np.empty(binner.n_sectors + EXTRA, dtype=np.float32)
-    obs[:binner.n_sectors] = binner(ranges)
-    obs[binner.n_sectors:binner.n_sectors + 3] = target_features(target_xy, max_target_distance)
-    obs[-2] = min(max(v / max_linear, -1.0), 1.0)
-    obs[-1] = min(max(omega / max_angular, -1.0), 1.0)
-    return obs
-
-
-def action_to_command(action, max_linear: float = 0.22, max_angular: float = 2.84,
-                      allow_reverse: bool = False):
-    """Map an action in [-1, 1]^2 to ``(v [m/s], omega [rad/s])`` (clipped first)."""
-    a0 = min(max(float(action[0]), -1.0), 1.0)
-    a1 = min(max(float(action[1]), -1.0), 1.0)
-    v = a0 * max_linear if allow_reverse else 0.5 * (a0 + 1.0) * max_linear
-    return v, a1 * max_angular
-
-
-def command_to_action(v: float, omega: float, max_linear: float = 0.22,
-                      max_angular: float = 2.84, allow_reverse: bool = False) -> np.ndarray:
-    """Inverse of :func:`action_to_command` (float32 (2,), clipped to [-1, 1])."""
-    a0 = v / max_linear if allow_reverse else 2.0 * v / max_linear - 1.0
-    return np.clip(np.array([a0, omega / max_angular], dtype=np.float32), -1.0, 1.0)
 
 
 # ---------------------------------------------------------------------- environment
 @dataclass(frozen=True)
 class RewardConfig:
-    """Reward weights (formula in the module docstring)."""
+    """Reward weights of the per-step reward.
+
+    One step's reward::
+
+        progress * (d_before - d_after)          # metres gained towards the target
+        + time                                   # a small cost per step
+        + proximity * max(0, 1 - c / safe)       # c: robot surface to nearest obstacle [m]
+        + goal       on reaching the target      # d <= goal_radius: terminated
+        + collision  on a contact                # the step was blocked: terminated
+    """
 
     progress: float = 10.0  # per metre of distance gained
     time: float = -0.01  # per step
@@ -192,17 +48,34 @@ class RewardConfig:
 
 
 class LocalNavEnv(gym.Env):
-    """Drive a differential-drive robot to a target a few metres away (module docstring)."""
+    """Drive a differential-drive robot to a target a few metres away.
+
+    Observation: :func:`~mdp_planner.core.observation.build_observation` scaled by the
+    robot's limits and the lidar's range (:attr:`obs_config`); action in [-1, 1]^2 through
+    :func:`~mdp_planner.core.observation.action_to_command`, one per ``control_dt`` s. The
+    physics step is ``physics_dt`` (sim_node: 0.01 s). Reward: :class:`RewardConfig`;
+    truncated after ``max_steps`` steps. ``info`` always carries ``is_success``,
+    ``collision``, ``distance`` [m] and ``kind`` (the layout).
+
+    Scenes: ``difficulty`` one of ``empty``, ``cluttered``, ``corridors``, ``doors``
+    (:mod:`mdp_planner.sim.obstacles`), ``mixed`` (uniform over those four) or
+    ``curriculum`` (``curriculum_level`` in [0, 1], settable at run time, e.g.
+    ``vec_env.set_attr('curriculum_level', 0.5)``, shifts the mix from empty to doors and
+    raises clutter density and target distance); or a given ``grid`` (e.g. a real map).
+    Start and target are drawn in free space with ``spawn_clearance``, in one connected
+    component of the space the robot fits through, ``target_distance`` apart.
+    """
 
     metadata = {'render_modes': ['rgb_array'], 'render_fps': 10}
 
     def __init__(self, difficulty: str = 'mixed', grid: Optional[OccupancyGrid] = None,
-                 n_sectors: int = N_SECTORS, control_dt: float = 0.1, max_steps: int = 400,
+                 n_sectors: int = DEFAULT.n_sectors, control_dt: float = DEFAULT.control_dt,
+                 max_steps: int = 400,
                  target_distance=(1.0, 4.0), goal_radius: float = 0.2,
                  spawn_clearance: float = 0.3, allow_reverse: bool = False,
                  robot: RobotConfig = RobotConfig(), lidar: LidarConfig = LidarConfig(),
                  reward: RewardConfig = RewardConfig(), physics_dt: float = 0.02,
-                 max_target_distance: float = MAX_TARGET_DISTANCE,
+                 max_target_distance: float = DEFAULT.max_target_distance,
                  curriculum_level: float = 0.0, allow_unknown: bool = False,
                  engine: str = 'planar', render_mode: Optional[str] = None):
         if grid is None and difficulty not in DIFFICULTIES:
@@ -212,7 +85,6 @@ class LocalNavEnv(gym.Env):
         if not 0.0 < target_distance[0] <= target_distance[1]:
             raise ValueError(f'target_distance must be 0 < min <= max, got {target_distance}')
         self.difficulty = difficulty if grid is None else 'grid'
-        self.n_sectors = int(n_sectors)
         self.control_dt = float(control_dt)
         self.max_steps = int(max_steps)
         self.target_distance = (float(target_distance[0]), float(target_distance[1]))
@@ -222,17 +94,18 @@ class LocalNavEnv(gym.Env):
         self.robot = robot
         self.lidar = lidar
         self.reward_config = reward
-        self.max_target_distance = float(max_target_distance)
         self.curriculum_level = float(curriculum_level)
         self.allow_unknown = allow_unknown
         self.render_mode = render_mode
         self.world = World(None, robot, lidar, physics_dt=physics_dt,
                            allow_unknown=allow_unknown, engine=engine)
-        self.binner = SectorBinner(lidar.angles, self.n_sectors, lidar.range_max,
-                                   lidar.range_min)
-        self.observation_space = spaces.Box(
-            low=np.array([0.0] * (self.n_sectors + 1) + [-1.0] * 4, dtype=np.float32),
-            high=np.ones(self.n_sectors + EXTRA, dtype=np.float32), dtype=np.float32)
+        self.obs_config = ObservationConfig(
+            n_sectors=int(n_sectors), max_target_distance=float(max_target_distance),
+            range_max=lidar.range_max, max_linear=robot.max_linear,
+            max_angular=robot.max_angular, control_dt=self.control_dt)
+        self.binner = self.obs_config.binner(lidar.angles, lidar.range_min)
+        low, high = observation_bounds(self.obs_config.n_sectors)
+        self.observation_space = spaces.Box(low=low, high=high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self._fixed = None
         if grid is not None:
@@ -356,10 +229,7 @@ class LocalNavEnv(gym.Env):
     def _observe(self) -> np.ndarray:
         self._ranges = self.world.scan()
         return build_observation(self._ranges, None, self.target_in_robot_frame(),
-                                 self.world.v, self.world.omega,
-                                 max_linear=self.robot.max_linear,
-                                 max_angular=self.robot.max_angular,
-                                 max_target_distance=self.max_target_distance,
+                                 self.world.v, self.world.omega, self.obs_config,
                                  binner=self.binner)
 
     def _info(self, success: bool, collision: bool) -> dict:

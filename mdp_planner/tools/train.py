@@ -2,7 +2,7 @@
 
 The controller the stack runs (``controller_node``) gets a route from the planner and
 feeds the actor the point one ``lookahead`` ahead of the robot on that route, together
-with the lidar sectors and its velocities (:func:`~mdp_planner.sim.nav_env.build_observation`).
+with the lidar sectors and its velocities (:mod:`mdp_planner.core.observation`).
 Training reproduces exactly that: :class:`RouteFollowEnv` plans a clearance-aware grid
 route from start to target on each episode's scene (:func:`plan_route`), replaces the
 observation's target by the lookahead point (tracked by the same
@@ -35,17 +35,17 @@ import torch
 from scipy import sparse
 from scipy.sparse import csgraph
 
+from mdp_planner import package_paths
+from mdp_planner.core.observation import ObservationConfig, command_to_action, set_target
 from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.core.pure_pursuit import PathTracker, PurePursuit, to_robot_frame
 from mdp_planner.core.td3 import TD3
 
-PACKAGE_MODELS = Path(__file__).resolve().parents[1] / 'models'
-DEFAULT_MODEL = PACKAGE_MODELS / 'local_controller_td3.pt'
+DEFAULT_MODEL = package_paths.shipped_model()
 
-#: Observation settings the shipped model is trained with; stored in its metadata, so
-#: the node builds the same observation.
-OBS_CONFIG = dict(n_sectors=24, max_target_distance=1.0, lookahead=0.6, range_max=3.5,
-                  max_linear=0.22, max_angular=2.84, control_dt=0.1)
+#: Observation settings the shipped model is trained with (the contract's defaults);
+#: stored in its metadata, so the node builds the same observation.
+OBS_CONFIG = ObservationConfig().to_dict()
 TRAIN_GOAL_RADIUS = 0.1  # [m] training episodes end this close (the node stops at 0.15)
 EVAL_GOAL_RADIUS = 0.15  # [m] = controller_node's default goal_tolerance
 MAX_STEPS = 600  # [steps] episode limit, raised per episode for long routes (see below)
@@ -133,18 +133,9 @@ class RouteFollowEnv(gym.Wrapper):
         return (w.x, w.y, w.yaw)
 
     def _rewrite(self, obs):
-        nav = self.nav
         pose = self._pose()
         target = self.tracker.lookahead_point(pose[:2], self.lookahead)
-        rel = to_robot_frame(target, pose)
-        d = math.hypot(rel[0], rel[1])
-        n = nav.n_sectors
-        obs = obs.copy()
-        if d < 1e-9:
-            obs[n:n + 3] = (0.0, 1.0, 0.0)
-        else:
-            obs[n:n + 3] = (min(d / nav.max_target_distance, 1.0), rel[0] / d, rel[1] / d)
-        return obs
+        return set_target(obs.copy(), to_robot_frame(target, pose), self.nav.obs_config)
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -206,7 +197,6 @@ class PurePursuitPolicy:
 
     def predict(self, obs, deterministic: bool = True):
         """The action (in [-1, 1]^2) that commands pure pursuit's (v, omega)."""
-        from mdp_planner.sim.nav_env import command_to_action
         nav = self.env.nav
         if self._tracker is not self.env.tracker:
             self._tracker = self.env.tracker
