@@ -4,6 +4,15 @@
   ros__parameters:
     robot_radius: 0.2        # [m] body (0.105 m) plus margin; every node inflates by this
     frame_id: map
+    # The robot (TurtleBot3 Burger): sim_node simulates it, controller_node keeps to it.
+    footprint_radius: 0.105  # [m] body; controller: a reading within it + 2 cm in the front
+                             # half is a safety stop
+    max_linear_speed: 0.22   # [m/s]
+    max_angular_speed: 2.84  # [rad/s]
+    max_linear_accel: 2.5    # [m/s^2]
+    max_angular_accel: 3.2   # [rad/s^2] controller: turns on the spot slow down in time
+    # Start pose [m, m, rad] (planner_node start, sim_node start_pose): by default the
+    # embedded map's (package_paths.DEFAULT_START_POSE); set both for another map.
 
 map_node:
   ros__parameters:
@@ -28,7 +37,6 @@ planner_node:
     pso_c1: 1.49618
     pso_c2: 1.49618
     seed: 0
-    start: [-2.0, -0.5, 0.0] # [m, m, rad] start until odom or initialpose arrives
 
 decision_node:
   ros__parameters:
@@ -66,11 +74,7 @@ controller_node:
     model_path: ""           # empty: the shipped mdp_planner/models/local_controller_td3.pt
     lookahead: 0.6           # [m] point ahead on the route steered to (the model's training value)
     goal_tolerance: 0.15     # [m] stop this close to the route's last point
-    max_linear_speed: 0.22   # [m/s]
-    max_angular_speed: 2.84  # [rad/s]
-    max_angular_accel: 3.2   # [rad/s^2] the robot's (sim_node max_angular_acceleration)
     safety_distance: 0.2     # [m] a scan reading this close ahead stops forward motion
-    footprint_radius: 0.105  # [m] body; a reading within it + 2 cm in the front half also stops it
     rotate_to_heading_angle: 0.4  # [rad] pure pursuit turns on the spot above this bearing
     recovery_lookahead: 0.25 # [m] after a safety stop: back off, then track the path closely
     recovery_distance: 1.0   # [m] ... for this much of the path
@@ -82,7 +86,6 @@ sim_node:
   ros__parameters:
     yaml_filename: ""        # empty: the world is map_node's "map" topic
     allow_unknown: false     # unknown cells are walls (warehouse shelves are unknown)
-    start_pose: [-2.0, -0.5, 0.0]   # [m, m, rad]; also where the reset service puts it
     real_time_factor: 0.0    # 0 = as fast as possible ...
     max_real_time_factor: 3.0  # ... but at most 3x wall time, so the stack keeps up on 2 cores
     physics_rate: 100.0      # [Hz sim]

@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import DEFAULT_MAP, spin_until, wait_for_subscribers
+from conftest import DEFAULT_MAP, PARAMS, spin_until, wait_for_subscribers
 
 START = [-2.0, -0.5, 0.0]  # free space on the TurtleBot3 sandbox, facing +x
 
@@ -231,3 +231,38 @@ def test_a_moving_robot_waits_for_a_fresh_command(ros, executor):
     spin_until(executor, lambda: False, timeout=0.5)
     assert sim.sim_time - t > 2.0
     assert spin_until(executor, lambda: probe.odom[-1].twist.twist.linear.x == 0.0)
+
+
+def test_robot_section_and_start_default_are_shared(ros, executor):
+    """params.yaml names each robot quantity once (/**); sim and controller both read it."""
+    import yaml
+    from rclpy.parameter import Parameter
+
+    from mdp_planner.core.occupancy import OccupancyGrid
+    from mdp_planner.nodes.controller_node import ControllerNode
+    from mdp_planner.nodes.sim_node import SimNode
+    from mdp_planner.package_paths import DEFAULT_START_POSE
+    shared = yaml.safe_load(PARAMS.read_text())['/**']['ros__parameters']
+    robot = {k: shared[k] for k in ('footprint_radius', 'max_linear_speed', 'max_angular_speed',
+                                    'max_angular_accel')}
+    args = ['--ros-args', '--params-file', str(PARAMS)]
+    sim = SimNode(cli_args=args, parameter_overrides=[
+        Parameter('yaml_filename', value=str(DEFAULT_MAP))])
+    ctrl = ControllerNode(cli_args=args)
+    executor.add_node(sim)
+    executor.add_node(ctrl)
+    for node in (sim, ctrl):
+        assert {k: node.params[k] for k in robot} == pytest.approx(robot)
+    assert sim.params['max_linear_accel'] == shared['max_linear_accel']
+    assert spin_until(executor, lambda: sim.world is not None)
+    r = sim.world.robot
+    assert (r.radius, r.max_linear, r.max_angular, r.max_angular_accel) == pytest.approx(
+        tuple(robot.values()))
+    # No start in the file: the nodes' one default, free space on the embedded map.
+    assert sim.params['start_pose'] == pytest.approx(DEFAULT_START_POSE)
+    grid = OccupancyGrid.from_yaml(str(DEFAULT_MAP))
+    assert grid.clearance(False)[tuple(grid.world_to_cell(
+        np.array([DEFAULT_START_POSE[:2]]))[0, ::-1])] > shared['robot_radius']
+    # A renamed quantity changes the simulated robot at run time.
+    assert sim.set_parameters([Parameter('max_linear_speed', value=0.3)])[0].successful
+    assert spin_until(executor, lambda: sim.world.robot.max_linear == 0.3)

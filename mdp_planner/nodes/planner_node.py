@@ -29,6 +29,7 @@ from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_grid, path_t
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
 from mdp_planner.nodes.spin import spin_node
+from mdp_planner.package_paths import DEFAULT_START_POSE
 
 
 def _check_start(value):
@@ -66,8 +67,8 @@ PARAMS = [
     Param('pso_c1', 1.49618, 'PSO cognitive weight c1', low=0.0, high=4.0),
     Param('pso_c2', 1.49618, 'PSO social weight c2', low=0.0, high=4.0),
     Param('seed', 0, 'Random seed of the PSO smoothing', low=0, high=2**31 - 1),
-    Param('start', [0.0, 0.0, 0.0], 'Start pose [x, y, yaw] (m, m, rad) used while no odom '
-          'and no initialpose has arrived', check=_check_start),
+    Param('start', list(DEFAULT_START_POSE), 'Start pose [x, y, yaw] (m, m, rad) used while '
+          'no odom and no initialpose has arrived', check=_check_start),
 ]
 SETTINGS = {f.name for f in fields(PlanSettings)}
 START_GRACE = 2.0  # [s wall] a goal waits this long after start-up for the first odometry

@@ -1,19 +1,11 @@
 """sim_node: the simulated robot (World) standing in for a TurtleBot3, on its own sim clock.
 
-Subscribes ``cmd_vel`` (geometry_msgs/Twist: clamped to the limits; NaN or inf is ignored
-with a warning; no command for ``cmd_timeout`` s of sim time stops the robot),
-``blockers`` (geometry_msgs/PoseArray: replaces the dynamic boxes, one square of
-``blocker_size`` per pose) and, when ``yaml_filename`` is empty, ``map`` (latched).
-Publishes ``odom`` (nav_msgs/Odometry: ground-truth pose in ``frame_id``, twist in
-``base_frame_id``), ``scan`` (sensor_msgs/LaserScan, sensor-data QoS, ``scan_frame_id``;
-+inf = no return within range_max, REP 117), ``clock`` (rosgraph_msgs/Clock) and
-``collisions`` (std_msgs/UInt32, the running count of contacts, also after a reset).
-Service ``reset`` (std_srvs/Empty) puts the robot back at ``start_pose``, at rest.
-
-The simulation steps in a thread of its own at ``physics_rate`` (sim time), paced to
-``real_time_factor`` times wall time (0: as fast as possible, capped by
-``max_real_time_factor`` when that is > 0, so other nodes sharing the CPU keep up).
-Every stamp is sim time (the clock it publishes), with or without ``use_sim_time``.
+Takes ``cmd_vel`` (clamped to the limits, non-finite ignored, stopped after
+``cmd_timeout`` s of silence), ``blockers`` (PoseArray: square boxes) and, when
+``yaml_filename`` is empty, the latched ``map``. Publishes ``odom`` (ground truth in
+``frame_id``), ``scan`` (+inf = no return, REP 117), ``clock`` and ``collisions``; the
+``reset`` service puts the robot back at ``start_pose``. The physics thread steps at
+``physics_rate``, paced by ``real_time_factor``; every stamp is sim time.
 """
 
 from __future__ import annotations
@@ -34,6 +26,7 @@ from std_msgs.msg import UInt32
 from std_srvs.srv import Empty
 
 from mdp_planner.core.occupancy import MapLoadError, OccupancyGrid
+from mdp_planner.package_paths import DEFAULT_START_POSE
 from mdp_planner.nodes.conversions import msg_to_grid, pose_xy_yaw, yaw_to_quaternion
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
@@ -41,10 +34,11 @@ from mdp_planner.nodes.spin import spin_node
 from mdp_planner.sim.world import TWO_PI, LidarConfig, RobotConfig, World
 
 #: parameters whose change rebuilds the world (robot pose kept)
-WORLD_PARAMS = {'allow_unknown', 'physics_rate', 'body_radius', 'max_linear_velocity',
-                'max_angular_velocity', 'max_linear_acceleration', 'max_angular_acceleration',
+WORLD_PARAMS = {'allow_unknown', 'physics_rate', 'footprint_radius', 'max_linear_speed',
+                'max_angular_speed', 'max_linear_accel', 'max_angular_accel',
                 'scan_beams', 'range_min', 'range_max', 'scan_angle_min', 'scan_fov',
                 'scan_noise_std', 'seed', 'engine'}
+ROBOT = RobotConfig()  # the parameters' defaults (TurtleBot3 Burger)
 MAX_LAG = 0.25  # [s] wall time the loop may fall behind its pace before it stops catching up
 
 
@@ -90,8 +84,8 @@ class SimNode(Node):
                   check=lambda v: None if v.strip() else 'must not be empty'),
             Param('scan_frame_id', 'base_scan', 'Frame of the scans',
                   check=lambda v: None if v.strip() else 'must not be empty'),
-            Param('start_pose', [-2.0, -0.5, 0.0], 'Start pose [x m, y m, yaw rad] in the map '
-                  'frame (at start-up and on the reset service)', check=_check_pose),
+            Param('start_pose', list(DEFAULT_START_POSE), 'Start pose [x m, y m, yaw rad] '
+                  'in the map frame (at start-up and on the reset service)', check=_check_pose),
             Param('real_time_factor', 1.0, 'Sim seconds per wall second; 0 = as fast as '
                   'possible', low=0.0, high=10000.0),
             Param('max_real_time_factor', 0.0, 'Cap of the as-fast-as-possible mode (sim '
@@ -109,15 +103,16 @@ class SimNode(Node):
                   'than this many sim seconds arrives, so a controller slowed down by a busy '
                   'machine still steers as often per sim second as it would in real time; '
                   '0 = never hold [s]', low=0.0, high=3600.0),
-            Param('body_radius', 0.105, 'Robot body radius [m] (collision cylinder)',
-                  low=0.01, high=5.0),
-            Param('max_linear_velocity', 0.22, 'Linear velocity limit [m/s]', low=0.0, high=10.0),
-            Param('max_angular_velocity', 2.84, 'Angular velocity limit [rad/s]',
+            Param('footprint_radius', ROBOT.radius, 'Robot body radius [m] (collision '
+                  'cylinder)', low=0.01, high=5.0),
+            Param('max_linear_speed', ROBOT.max_linear, 'Linear velocity limit [m/s]',
+                  low=0.0, high=10.0),
+            Param('max_angular_speed', ROBOT.max_angular, 'Angular velocity limit [rad/s]',
                   low=0.0, high=50.0),
-            Param('max_linear_acceleration', 2.5, 'Linear acceleration limit [m/s^2]',
-                  low=0.01, high=100.0),
-            Param('max_angular_acceleration', 3.2, 'Angular acceleration limit [rad/s^2]',
-                  low=0.01, high=500.0),
+            Param('max_linear_accel', ROBOT.max_linear_accel, 'Linear acceleration limit '
+                  '[m/s^2]', low=0.01, high=100.0),
+            Param('max_angular_accel', ROBOT.max_angular_accel, 'Angular acceleration limit '
+                  '[rad/s^2]', low=0.01, high=500.0),
             Param('scan_beams', 360, 'Lidar beams per scan', low=1, high=100000),
             Param('range_min', 0.12, 'Lidar minimum range [m]', low=0.0, high=100.0),
             Param('range_max', 3.5, 'Lidar maximum range [m]', low=0.01, high=1000.0),
@@ -237,10 +232,10 @@ class SimNode(Node):
     # ------------------------------------------------------------------ simulation
     def _make_world(self, grid: OccupancyGrid, old) -> World:
         p = self.params
-        robot = RobotConfig(radius=p['body_radius'], max_linear=p['max_linear_velocity'],
-                            max_angular=p['max_angular_velocity'],
-                            max_linear_accel=p['max_linear_acceleration'],
-                            max_angular_accel=p['max_angular_acceleration'])
+        robot = RobotConfig(radius=p['footprint_radius'], max_linear=p['max_linear_speed'],
+                            max_angular=p['max_angular_speed'],
+                            max_linear_accel=p['max_linear_accel'],
+                            max_angular_accel=p['max_angular_accel'])
         lidar = LidarConfig(beams=p['scan_beams'], range_min=p['range_min'],
                             range_max=p['range_max'], angle_min=p['scan_angle_min'],
                             fov=p['scan_fov'], noise_std=p['scan_noise_std'])
