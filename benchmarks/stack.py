@@ -30,7 +30,8 @@ sys.path.insert(0, str(ROOT))
 
 from mdp_planner.core.maps import rooms_and_doors  # noqa: E402
 from mdp_planner.core.occupancy import OccupancyGrid  # noqa: E402
-from mdp_planner.tools.record import RunRecord, path_length  # noqa: E402
+from mdp_planner.core.polyline import path_length  # noqa: E402
+from mdp_planner.tools.record import RunRecord  # noqa: E402
 from mdp_planner.tools.scenarios import sample_start_goal  # noqa: E402
 
 MAX_SPEED = 0.22  # [m/s] TurtleBot3 Burger

@@ -1,14 +1,9 @@
 """Path tracking for the local controller: a lookahead point on a path, and pure pursuit.
 
-Pure pursuit (Coulter 1992, CMU-RI-TR-92-01) steers along the circular arc through the
-robot and a point one lookahead distance ahead on the path: curvature ``2 y / L**2`` for
-the point ``(x, y)`` in the robot frame at distance ``L``. It is the classical baseline
-of the learned controller and its fallback when no model can be loaded.
-
-:class:`PathTracker` (shared by both controllers) keeps the robot's progress along a
-path as an arc length that only moves forward, so that a path which comes back near
-itself is not short-cut, and returns the lookahead point. All positions are in the
-path's frame (``map``) [m]; angles [rad].
+:class:`PathTracker` (both controllers use it) keeps the robot's progress along a path as
+an arc length that only moves forward and returns the lookahead point; pure pursuit
+(Coulter 1992, CMU-RI-TR-92-01), the learned controller's baseline and fallback, steers
+on the arc through that point. Positions in the path's frame (``map``) [m], angles [rad].
 """
 
 from __future__ import annotations
@@ -17,6 +12,8 @@ import math
 from typing import Optional, Tuple
 
 import numpy as np
+
+from mdp_planner.core.polyline import arc_lengths, segment_lengths
 
 SEARCH_WINDOW = 2.0  # [m] of arc length ahead of the last progress searched for the robot
 
@@ -44,10 +41,9 @@ class PathTracker:
         keep = np.ones(len(pts), dtype=bool)
         keep[1:] = np.any(np.diff(pts, axis=0) != 0.0, axis=1)
         self.points = pts[keep]
-        seg = np.diff(self.points, axis=0)
-        self._seg = seg
-        self._seg_len = np.hypot(seg[:, 0], seg[:, 1])
-        self.s = np.concatenate([[0.0], np.cumsum(self._seg_len)])
+        self._seg = np.diff(self.points, axis=0)
+        self._seg_len = segment_lengths(self.points[:-1], self.points[1:])
+        self.s = arc_lengths(self.points)  # [m] at each point
         self.length = float(self.s[-1])
         self.progress = 0.0
 

@@ -1,16 +1,10 @@
 """Path post-processing: greedy shortcutting, then PSO over the interior waypoints.
 
-Both steps take the collision test as a callable ``segments_free(p, q) -> (N,) bool`` on
-batches of segments (``OccupancyGrid.segments_free`` of the inflated map, say) and an
-optional segment cost ``cost(p, q) -> (N,)`` [m] (default: Euclidean length). Provided
-the input path passes the test, neither step returns a path with a segment that fails
-it, and neither returns a path whose summed ``cost`` exceeds the input's (up to
-``COST_TOL`` per shortcut). What is guaranteed is the cost, not the length: they are the
-same only when ``cost`` is the length (no graded keepout cells, or keepout_weight 0).
-The shortcut pass is never longer either, since each jump replaces a sub-path by the
-straight segment between its ends. PSO, under a graded keepout cost (length times
-``1 + weight * m / 100``), may trade length for cost: it can return a path longer than
-its input that detours around a graded zone the input crossed.
+Both take the collision test ``segments_free(p, q) -> (N,) bool`` on batches of segments
+and an optional segment cost ``cost(p, q) -> (N,)`` [m] (default: the length). From a path
+that passes the test, neither returns one with a failing segment or a higher summed cost
+(up to ``COST_TOL`` per shortcut); the cost, not the length: under a graded keepout cost
+PSO may return a longer path that costs less.
 """
 
 from __future__ import annotations
@@ -18,24 +12,22 @@ from __future__ import annotations
 import numpy as np
 
 from mdp_planner.core import pso
+from mdp_planner.core.polyline import path_length, segment_lengths
 
 METHODS = ('none', 'shortcut', 'pso')
 COST_TOL = 1e-9  # [m] a shortcut may not cost more than the sub-path it replaces
 CHUNK = 8         # first look-ahead of the shortcut pass [points]
-
-
-def euclidean(p, q) -> np.ndarray:
-    """Lengths [m] of segments p[i] -> q[i]."""
-    d = np.asarray(q, dtype=np.float64) - np.asarray(p, dtype=np.float64)
-    return np.hypot(d[:, 0], d[:, 1])
+euclidean = segment_lengths  # the default segment cost (name still used by global_planner)
 
 
 def path_cost(points, cost=None) -> float:
     """Summed segment cost of a polyline (N, 2) [m]; its length by default."""
+    if cost is None:
+        return path_length(points)
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     if len(pts) < 2:
         return 0.0
-    return float(np.sum((cost or euclidean)(pts[:-1], pts[1:])))
+    return float(np.sum(cost(pts[:-1], pts[1:])))
 
 
 def drop_collinear(points, tol: float = 1e-9) -> np.ndarray:
@@ -51,7 +43,7 @@ def drop_collinear(points, tol: float = 1e-9) -> np.ndarray:
     cross = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
     ahead = np.einsum('ij,ij->i', b - a, c - b) > 0  # no U-turn
     keep = np.ones(len(pts), bool)
-    keep[1:-1] = ~((np.abs(cross) <= tol * (1.0 + euclidean(a, c) ** 2)) & ahead)
+    keep[1:-1] = ~((np.abs(cross) <= tol * (1.0 + segment_lengths(a, c) ** 2)) & ahead)
     return pts[keep]
 
 
@@ -68,7 +60,7 @@ def shortcut(points, segments_free, cost=None) -> np.ndarray:
     n = len(pts)
     if n < 3:
         return pts
-    cost = cost or euclidean
+    cost = cost or segment_lengths
     cum = np.concatenate([[0.0], np.cumsum(cost(pts[:-1], pts[1:]))])
     keep = [0]
     i = 0
@@ -100,9 +92,9 @@ def optimize(points, segments_free, cost=None, n_particles: int = 24, iters: int
     that outweighs any free path for every segment failing ``segments_free``. The
     shortcut path is particle 0, so the swarm's best is never worse; the winner is
     re-checked and shortcut once more. The result never costs more than the shortcut
-    path, but with a graded keepout ``cost`` it may be longer (see the module notes).
+    path, but with a graded keepout ``cost`` it may be longer (it trades length for cost).
     """
-    cost = cost or euclidean
+    cost = cost or segment_lengths
     base = shortcut(points, segments_free, cost)
     m = len(base) - 2
     if m <= 0 or iters <= 0 or radius <= 0:

@@ -7,17 +7,10 @@ sim time [s], positions map frame [m], yaw [rad].
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import asdict, dataclass, field
 from typing import List, Optional
 
-
-def path_length(points) -> float:
-    """Length [m] of a polyline given as a sequence of ``[x, y, ...]`` rows."""
-    total = 0.0
-    for a, b in zip(points, points[1:]):
-        total += math.hypot(b[0] - a[0], b[1] - a[1])
-    return total
+from mdp_planner.core.polyline import path_length
 
 
 @dataclass
