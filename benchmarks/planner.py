@@ -41,10 +41,11 @@ os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 
 from mdp_planner.core import pso  # noqa: E402
+from mdp_planner.core.global_planner import GlobalPlanner, PlanSettings  # noqa: E402
+from mdp_planner.core.graph import Graph, attach  # noqa: E402
 from mdp_planner.core.occupancy import OccupancyGrid  # noqa: E402
 from mdp_planner.core.roadmap import build_prm  # noqa: E402
-from mdp_planner.core.search import (GlobalPlanner, Graph, PlanSettings, astar,  # noqa: E402
-                                     attach, dijkstra, dijkstra_heap, shortest_path)
+from mdp_planner.core.search import astar, dijkstra, dijkstra_heap, shortest_path  # noqa: E402
 
 K = 10
 RADIUS = 0.2  # [m]

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from conftest import MOVINGAI
-from mdp_planner.core.search import astar, dijkstra, grid_graph, shortest_path
+from mdp_planner.core.grid_graph import grid_graph
+from mdp_planner.core.search import astar, dijkstra, shortest_path
 
 PASSABLE = ('.', 'G', 'S')
 SHORT = 800.0      # [cells] scenario length splitting the maze sample

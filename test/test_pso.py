@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from mdp_planner.core import pso
+from mdp_planner.core.global_planner import GlobalPlanner, PlanSettings
 from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.core.roadmap import build_prm
-from mdp_planner.core.search import GlobalPlanner, PlanSettings
 from mdp_planner.core.smoothing import (drop_collinear, optimize, path_cost, shortcut,
                                         smooth)
 

@@ -1,4 +1,4 @@
-"""Graph search: the seed's worked example, shaping, keepout, agreement with networkx."""
+"""Graph search: the seed's worked example, textbook vs fast forms, shaping, keepout, networkx."""
 
 import itertools
 import math
@@ -12,9 +12,11 @@ from conftest import MAPS
 from mdp_planner.core import keepout
 from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.core.roadmap import build_prm
-from mdp_planner.core.search import (Attachment, GlobalPlanner, Graph, PlanSettings, astar,
-                                     attach, bfs, bfs_tree, dijkstra, dijkstra_heap,
-                                     grid_graph, shortest_path, snap_to_free)
+from mdp_planner.core.global_planner import GlobalPlanner, PlanSettings, snap_to_free
+from mdp_planner.core.graph import Attachment, Graph, attach
+from mdp_planner.core.grid_graph import grid_graph
+from mdp_planner.core.search import (astar, astar_heap, bfs, bfs_queue, bfs_tree, dijkstra,
+                                     dijkstra_heap, dijkstra_tree, shortest_path)
 
 # The seed's graph: A-E with AB=2, AC=4, BC=1, BD=7, CD=3, CE=5, DE=2.
 A, B, C, D, E = range(5)
@@ -44,6 +46,8 @@ def test_seed_graph_shortest_a_to_e_is_8():
     ga = seed_graph(coords=np.zeros((5, 2)))
     assert astar(ga, A, E).cost == pytest.approx(8.0)
     assert dijkstra_heap(g, A, E).cost == pytest.approx(8.0)
+    assert astar_heap(ga, A, E).cost == pytest.approx(8.0)
+    assert dijkstra_heap(g, A).dist.tolist() == pytest.approx([0, 2, 3, 6, 8])
 
 
 def test_seed_graph_bfs_tree():
@@ -54,6 +58,9 @@ def test_seed_graph_bfs_tree():
     assert tree.pred[B] == A and tree.pred[C] == A and tree.pred[E] == C
     assert tree.pred[D] in (B, C)  # two 2-hop routes to D
     r = bfs(g, A, E)
+    assert r.nodes.tolist() == [A, C, E] and r.hops == 2 and r.cost == pytest.approx(9.0)
+    assert bfs_queue(g, A).dist.tolist() == [0, 1, 1, 2, 2]
+    r = bfs_queue(g, A, E)
     assert r.nodes.tolist() == [A, C, E] and r.hops == 2 and r.cost == pytest.approx(9.0)
 
 
@@ -142,6 +149,94 @@ def random_graph(rng, kind):
     if kind == 'stretched':
         return n, e, length * rng.uniform(1.0, 2.0, len(e)), pts
     return n, e, rng.uniform(0.0, 5.0, len(e)), None
+
+
+# ---------------------------------------------------------------------- textbook = fast
+def edge_weights(g):
+    """{(u, v): w} of a graph's edges, caller ids."""
+    m = g.to_csr().tocoo()
+    return dict(zip(zip(m.row.tolist(), m.col.tolist()), m.data.tolist()))
+
+
+def assert_valid_path(weights, r, s, t):
+    """``r`` runs from s to t over edges of the graph, and its cost is their summed weight."""
+    nodes = r.nodes.tolist()
+    assert nodes[0] == s and nodes[-1] == t and r.hops == len(nodes) - 1
+    assert all((a, b) in weights for a, b in zip(nodes[:-1], nodes[1:]))
+    total = sum(weights[a, b] for a, b in zip(nodes[:-1], nodes[1:]))
+    assert total == pytest.approx(r.cost, rel=1e-9, abs=1e-12)
+
+
+def assert_valid_tree(weights, tree, s):
+    """Every reached node's distance is its predecessor's plus the edge between them."""
+    reached = np.flatnonzero(np.isfinite(tree.dist))
+    assert tree.dist[s] == 0 and tree.pred[s] == -1
+    for v in reached[reached != s].tolist():
+        u = int(tree.pred[v])
+        assert (u, v) in weights and np.isfinite(tree.dist[u])
+    unreached = np.flatnonzero(~np.isfinite(tree.dist))
+    assert np.all(tree.pred[unreached] == -1)
+
+
+def assert_forms_agree(g, pairs):
+    """The textbook forms and the fast forms: equal costs and hop counts, valid paths."""
+    weights = edge_weights(g)
+    for s, t in pairs:
+        forms = [(dijkstra_heap, dijkstra)]
+        if g.coords is not None:
+            forms.append((astar_heap, astar))
+        for plain, fast in forms:
+            a, b = plain(g, s, t), fast(g, s, t)
+            assert a.found == b.found
+            if a.found:
+                assert a.cost == pytest.approx(b.cost, rel=1e-9, abs=1e-12)
+                assert_valid_path(weights, a, s, t)
+                assert_valid_path(weights, b, s, t)
+        a, b = bfs_queue(g, s, t), bfs(g, s, t)
+        assert a.hops == b.hops
+        if a.found:
+            assert_valid_path(weights, a, s, t)
+            assert_valid_path(weights, b, s, t)
+        for plain, fast, exact in ((dijkstra_heap, dijkstra_tree, False),
+                                   (bfs_queue, bfs_tree, True)):
+            a, b = plain(g, s), fast(g, s)
+            assert np.array_equal(np.isfinite(a.dist), np.isfinite(b.dist))
+            ok = np.isfinite(a.dist)
+            if exact:
+                assert np.array_equal(a.dist[ok], b.dist[ok])
+            else:
+                assert a.dist[ok] == pytest.approx(b.dist[ok], rel=1e-9, abs=1e-12)
+            assert_valid_tree(weights, a, s)
+            assert_valid_tree(weights, b, s)
+
+
+@pytest.mark.parametrize('kind', ['euclidean', 'stretched', 'abstract', 'directed'])
+def test_textbook_and_fast_forms_agree_on_random_graphs(kind):
+    """The spec of the fast searches: the textbook heap / queue loops' answers.
+
+    100 random graphs x 3 queries per kind (with and without coordinates, directed,
+    disconnected ones among them): costs equal, hop counts equal, every path and tree
+    made of the graph's edges.
+    """
+    rng = np.random.default_rng({'euclidean': 20, 'stretched': 21, 'abstract': 22,
+                                 'directed': 23}[kind])
+    for _ in range(100):
+        n, e, w, pts = random_graph(rng, 'stretched' if kind == 'directed' else kind)
+        g = Graph.from_edges(n, e, w, coords=pts, directed=kind == 'directed')
+        assert_forms_agree(g, rng.integers(0, n, (3, 2)).tolist())
+
+
+def test_textbook_and_fast_forms_agree_on_a_real_roadmap():
+    """On depot's 3,000-node roadmap (stored in Morton order) and a shaped copy of it."""
+    grid = OccupancyGrid.from_yaml(str(MAPS / 'depot.yaml'))
+    rm = build_prm(grid, 3000, k=10, robot_radius=0.2, seed=0)
+    g = Graph.from_roadmap(rm)
+    assert g._perm is not None   # the caller's ids differ from the internal order
+    rng = np.random.default_rng(7)
+    assert_forms_agree(g, rng.integers(0, rm.n_nodes, (20, 2)).tolist())
+    shaped = g.shaped(reward=rng.uniform(0, 0.3, rm.n_nodes),
+                      penalty=rng.uniform(0, 0.3, rm.n_nodes))
+    assert_forms_agree(shaped, rng.integers(0, rm.n_nodes, (10, 2)).tolist())
 
 
 @pytest.mark.parametrize('kind', ['euclidean', 'stretched', 'abstract', 'directed'])

@@ -20,9 +20,10 @@ from nav_msgs.msg import Odometry, Path
 from rclpy.node import Node
 from visualization_msgs.msg import MarkerArray
 
+from mdp_planner.core.global_planner import GRAPHS, GlobalPlanner, PlanSettings
 from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.core.roadmap import Roadmap
-from mdp_planner.core.search import ALGORITHMS, GRAPHS, GlobalPlanner, PlanSettings
+from mdp_planner.core.search import ALGORITHMS
 from mdp_planner.core.smoothing import METHODS
 from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_grid, path_to_msg,
                                            pose_xy_yaw)
