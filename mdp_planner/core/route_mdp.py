@@ -14,9 +14,10 @@ from typing import Optional
 import gymnasium as gym
 import numpy as np
 from scipy import sparse
-from scipy.sparse import csgraph
 
+from mdp_planner.core.graph import Graph
 from mdp_planner.core.mdp import MDP, Solution, policy_iteration, value_iteration
+from mdp_planner.core.search import dijkstra_tree
 
 NOMINAL_SPEED = 0.22   # [m/s] TurtleBot3 Burger top speed
 METHODS = ('value_iteration', 'policy_iteration')   # what RouteMDP.solve runs
@@ -115,18 +116,11 @@ class RouteMDP:
         """Shortest distances [m] to the goal over edges with ``p > 0``, and the tree."""
         rm = self.roadmap
         open_ = self.success > 0.0
-        i, j = rm.edges[open_, 0], rm.edges[open_, 1]
-        w = rm.lengths[open_]
-        # A zero-length edge would vanish from a sparse matrix: keep it with a tiny weight.
-        w = np.where(w > 0.0, w, 1e-12)
-        graph = sparse.csr_matrix((np.concatenate([w, w]),
-                                   (np.concatenate([i, j]), np.concatenate([j, i]))),
-                                  shape=(rm.n_nodes, rm.n_nodes))
-        dist, pred = csgraph.dijkstra(graph, directed=False, indices=self.goal,
-                                      return_predecessors=True)
-        self.distance = dist                       # [m]
-        self.tree_next = pred.astype(np.int64)     # next node toward the goal, -9999 none
-        self.reachable = np.isfinite(dist)
+        graph = Graph.from_edges(rm.n_nodes, rm.edges[open_], rm.lengths[open_])
+        tree = dijkstra_tree(graph, self.goal)
+        self.distance = tree.dist                  # [m]
+        self.tree_next = tree.pred                 # next node toward the goal, -1 none
+        self.reachable = np.isfinite(tree.dist)
 
     def _build_mdp(self):
         n, d = self.neighbors.shape

@@ -32,13 +32,13 @@ from typing import Optional, Sequence
 import gymnasium as gym
 import numpy as np
 import torch
-from scipy import sparse
-from scipy.sparse import csgraph
 
 from mdp_planner import package_paths
+from mdp_planner.core.graph import Graph
 from mdp_planner.core.observation import ObservationConfig, command_to_action, set_target
 from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.core.pure_pursuit import PathTracker, PurePursuit, to_robot_frame
+from mdp_planner.core.search import dijkstra
 from mdp_planner.core.td3 import TD3
 
 DEFAULT_MODEL = package_paths.shipped_model()
@@ -66,9 +66,9 @@ def plan_route(grid: OccupancyGrid, start, goal, robot_radius: float = ROUTE_MAR
 
     Only cells whose centre is more than ``robot_radius`` from an obstacle are used; a
     step's cost is its length times ``1 + weight * max(0, 1 - clearance /
-    prefer_clearance)``, so the route keeps to the middle of doors and corridors (Dijkstra
-    with scipy on the cell graph). The first and last points are ``start`` and ``goal``.
-    Raises ValueError when no route exists.
+    prefer_clearance)``, so the route keeps to the middle of doors and corridors
+    (:func:`~mdp_planner.core.search.dijkstra` on the cell graph). The first and last
+    points are ``start`` and ``goal``. Raises ValueError when no route exists.
     """
     clearance = grid.clearance(allow_unknown)
     h, w = clearance.shape
@@ -87,17 +87,14 @@ def plan_route(grid: OccupancyGrid, start, goal, robot_radius: float = ROUTE_MAR
         rows.append(index[a][both])
         cols.append(index[b][both])
         weights.append(math.hypot(dr, dc) * 0.5 * (cost[a][both] + cost[b][both]))
-    edges = (np.concatenate(rows), np.concatenate(cols))
-    graph = sparse.coo_matrix((np.concatenate(weights), edges), shape=(h * w, h * w)).tocsr()
+    edges = np.stack([np.concatenate(rows), np.concatenate(cols)], axis=1)
+    graph = Graph.from_edges(h * w, edges, np.concatenate(weights))
     s = int(cells[0, 1] * w + cells[0, 0])
     g = int(cells[1, 1] * w + cells[1, 0])
-    dist, pred = csgraph.dijkstra(graph, directed=False, indices=s, return_predecessors=True)
-    if not np.isfinite(dist[g]):
+    route = dijkstra(graph, s, g)
+    if not route.found:
         raise ValueError('no route between start and goal')
-    chain = [g]
-    while chain[-1] != s:
-        chain.append(int(pred[chain[-1]]))
-    chain = np.array(chain[::-1])
+    chain = route.nodes
     pts = grid.cell_to_world(np.stack([chain % w, chain // w], axis=1))
     pts[0], pts[-1] = start, goal
     return pts
