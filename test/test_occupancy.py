@@ -1,12 +1,19 @@
 """The map loader, transforms, inflation and batched segment checks (no ROS)."""
 
+import struct
+import time
+import tracemalloc
+import zlib
+from pathlib import Path
+
 import numpy as np
 import pytest
 import yaml
 from conftest import DEFAULT_MAP, MAPS, REAL_MAPS
 from PIL import Image
 
-from mdp_planner.core.occupancy import MapLoadError, OccupancyGrid
+from mdp_planner.core.occupancy import (RESOLUTION_RANGE, MapLimits, MapLoadError,
+                                        OccupancyGrid)
 
 # Every map in config/maps, so that a map added there is checked without editing this file.
 SHARED_MAPS = sorted(p.stem for p in MAPS.glob('*.yaml'))
@@ -250,3 +257,144 @@ def test_to_yaml_round_trip(tmp_path):
     back = OccupancyGrid.from_yaml(grid.to_yaml(str(tmp_path / 'copy.yaml')))
     np.testing.assert_array_equal(back.data, grid.data)
     assert back.resolution == grid.resolution and back.origin == grid.origin
+
+
+# ---------------------------------------------------------------------- hostile files
+def png_of_one_colour(path, width, height, value=254, rows=100):
+    """Write a ``width`` x ``height`` 8-bit grey PNG of one value, fast and small.
+
+    Each block of ``rows`` rows is deflated once and repeated (a full flush makes the
+    blocks independent), so a 20000 x 20000 bomb takes ~1 s and ~440 KB.
+    """
+    def chunk(kind, data):
+        return (struct.pack('>I', len(data)) + kind + data
+                + struct.pack('>I', zlib.crc32(kind + data)))
+    assert height % rows == 0
+    block = (b'\x00' + bytes([value]) * width) * rows
+    comp = zlib.compressobj(9, zlib.DEFLATED, -15)
+    comp.compress(block)
+    comp.flush(zlib.Z_FULL_FLUSH)
+    again = comp.compress(block) + comp.flush(zlib.Z_FULL_FLUSH)
+    adler = 1
+    for _ in range(height // rows):
+        adler = zlib.adler32(block, adler)
+    body = b'\x78\xda' + again * (height // rows) + comp.flush() + struct.pack('>I', adler)
+    ihdr = struct.pack('>IIBBBBB', width, height, 8, 0, 0, 0, 0)
+    Path(path).write_bytes(b'\x89PNG\r\n\x1a\n' + chunk(b'IHDR', ihdr) + chunk(b'IDAT', body)
+                           + chunk(b'IEND', b''))
+    return path
+
+
+def map_yaml(tmp_path, image, name='m.yaml', **meta):
+    doc = dict(image=image, resolution=0.05, origin=[0.0, 0.0, 0.0])
+    doc.update(meta)
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+ALIAS_BOMB = '''a: &a ["x", "x", "x", "x", "x", "x", "x", "x", "x"]
+b: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a]
+c: &c [*b, *b, *b, *b, *b, *b, *b, *b, *b]
+d: &d [*c, *c, *c, *c, *c, *c, *c, *c, *c]
+e: &e [*d, *d, *d, *d, *d, *d, *d, *d, *d]
+f: &f [*e, *e, *e, *e, *e, *e, *e, *e, *e]
+g: &g [*f, *f, *f, *f, *f, *f, *f, *f, *f]
+h: &h [*g, *g, *g, *g, *g, *g, *g, *g, *g]
+i: &i [*h, *h, *h, *h, *h, *h, *h, *h, *h]
+'''
+
+
+def test_png_decompression_bomb_is_rejected_before_decoding(tmp_path):
+    png_of_one_colour(tmp_path / 'bomb.png', 20000, 20000)
+    assert (tmp_path / 'bomb.png').stat().st_size < 1_000_000
+    t0 = time.perf_counter()
+    with pytest.raises(MapLoadError, match='too large|cells'):
+        OccupancyGrid.from_yaml(str(map_yaml(tmp_path, 'bomb.png')))
+    assert time.perf_counter() - t0 < 2.0
+
+
+def test_cell_limit_applies_to_png_and_pgm(tmp_path):
+    png_of_one_colour(tmp_path / 'big.png', 1200, 1000)
+    (tmp_path / 'big.pgm').write_bytes(b'P5\n1200 1000\n255\n' + bytes(1200 * 1000))
+    small = MapLimits(max_cells=1_000_000)
+    for image in ('big.png', 'big.pgm'):
+        path = str(map_yaml(tmp_path, image))
+        with pytest.raises(MapLoadError, match='1200 x 1000 = 1200000 cells, more than the '
+                                               'limit of 1000000'):
+            OccupancyGrid.from_yaml(path, small)
+        assert OccupancyGrid.from_yaml(path).data.shape == (1000, 1200)
+    # A PGM header may claim any size: the default limit stops it before any raster read.
+    (tmp_path / 'huge.pgm').write_bytes(b'P5\n20000 20000\n255\n')
+    with pytest.raises(MapLoadError, match='more than the limit of 100000000'):
+        OccupancyGrid.from_yaml(str(map_yaml(tmp_path, 'huge.pgm')))
+    with pytest.raises(MapLoadError, match='bytes, more than the limit'):
+        OccupancyGrid.from_yaml(str(map_yaml(tmp_path, 'big.pgm')),
+                                MapLimits(max_image_bytes=1000))
+
+
+def test_decoding_does_not_build_float64_images(tmp_path):
+    # 4 M cells: a float64 copy alone is 32 MB; the lean decoder needs a few bytes a cell.
+    pixels = np.full((2000, 2000), 254, np.uint8)
+    pixels[::7] = 0
+    (tmp_path / 'm.pgm').write_bytes(b'P5\n2000 2000\n255\n' + pixels.tobytes())
+    Image.fromarray(pixels).save(tmp_path / 'm.png')
+    for image in ('m.pgm', 'm.png'):
+        path = str(map_yaml(tmp_path, image, name=f'{image}.yaml'))
+        tracemalloc.start()
+        grid = OccupancyGrid.from_yaml(path)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert (grid.data == 100).sum() == (pixels == 0).sum()
+        assert peak < 4 * pixels.size, (image, peak)
+
+
+@pytest.mark.parametrize('text, message', [
+    (ALIAS_BOMB + 'image: *i\nresolution: 0.05\norigin: [0, 0, 0]\n', 'alias bomb'),
+    (ALIAS_BOMB + 'image: m.pgm\nmode: *i\nresolution: 0.05\norigin: [0, 0, 0]\n',
+     'alias bomb'),
+    ('image: ' + '[' * 5000 + ']' * 5000 + '\nresolution: 0.05\norigin: [0, 0, 0]\n',
+     'nested deeper'),
+    ('image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n' + '# pad\n' * 20000,
+     'bytes, more than the limit'),
+    ('image: [m.pgm]\nresolution: 0.05\norigin: [0, 0, 0]\n', 'image must be a file name'),
+    ('image: m.pgm\nresolution: [0.05]\norigin: [0, 0, 0]\n', 'non-numeric'),
+])
+def test_hostile_yaml_is_rejected_quickly(tmp_path, text, message):
+    (tmp_path / 'm.pgm').write_bytes(b'P5\n2 2\n255\n' + bytes(4))
+    (tmp_path / 'm.yaml').write_text(text)
+    t0 = time.perf_counter()
+    with pytest.raises(MapLoadError, match=message):
+        OccupancyGrid.from_yaml(str(tmp_path / 'm.yaml'))
+    assert time.perf_counter() - t0 < 2.0
+
+
+@pytest.mark.parametrize('field, value, message', [
+    ('resolution', 1e-300, 'resolution must be > 0 and within'),
+    ('resolution', 1e-30, 'resolution must be > 0 and within'),
+    ('resolution', 1e9, 'resolution must be > 0 and within'),
+    ('resolution', float('nan'), 'resolution must be > 0 and within'),
+    ('origin', [1e300, 0.0, 0.0], 'origin'),
+    ('origin', [0.0, float('inf'), 0.0], 'origin must be finite'),
+])
+def test_unusable_resolution_and_origin_are_rejected(tmp_path, field, value, message):
+    (tmp_path / 'm.pgm').write_bytes(b'P5\n2 2\n255\n' + bytes(4))
+    with pytest.raises(MapLoadError, match=message):
+        OccupancyGrid.from_yaml(str(map_yaml(tmp_path, 'm.pgm', **{field: value})))
+
+
+def test_grid_rejects_resolutions_that_break_float32_or_int64():
+    for res in (1e-300, 1e-30, 0.0, -1.0, float('inf')):
+        with pytest.raises(MapLoadError, match='resolution'):
+            OccupancyGrid(np.zeros((4, 4), np.int8), res)
+    # Every accepted resolution survives the message's float32 and the cell arithmetic.
+    lo, hi = RESOLUTION_RANGE
+    for res in (lo, 0.05, hi):
+        assert np.float32(res) > 0
+        grid = OccupancyGrid(np.zeros((4, 4), np.int8), res)
+        far = [[1e300, -1e300], [1e15, 1e15]]
+        with np.errstate(all='raise'):
+            assert not grid.is_free(far).any()
+            assert not grid.segments_free(far, [[0.0, 0.0], [0.0, 0.0]]).any()
+    with pytest.raises(MapLoadError, match='spans'):
+        OccupancyGrid(np.zeros((1, 20000), np.int8), hi)  # 2e7 m wide

@@ -10,7 +10,9 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import re
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 import yaml
@@ -23,9 +25,64 @@ LETHAL_THRESHOLD = 65  # [%] occupancy at or above which a cell blocks the robot
 MODES = ('trinary', 'scale', 'raw')
 SEGMENT_SPLITS = 3  # halvings of a segment near obstacles before cell traversal
 
+# Limits of what a map file (or message) may hold. A real building at 5 cm is a few
+# million cells; the limits stop a crafted file from taking the host's memory or time.
+MAX_CELLS = 100_000_000      # cells: 100 MB as int8 (inflation and roadmaps need ~10x)
+MAX_IMAGE_BYTES = 1 << 30    # [bytes] map image file (a 100 M-cell 8-bit PGM is 100 MB)
+MAX_YAML_BYTES = 64 << 10    # [bytes] map YAML (a real one is a few lines)
+MAX_YAML_DEPTH = 8           # nested collections in a map YAML (origin is depth 2)
+MAX_YAML_NODES = 10_000      # YAML nodes after alias expansion (an alias bomb has billions)
+RESOLUTION_RANGE = (1e-4, 1e3)  # [m/cell] 0.1 mm .. 1 km: exact enough as float32
+MAX_COORDINATE = 1e7         # [m] bound on |origin x, y| and on the map's extent
+HEADER_BYTES = 64 << 10      # [bytes] most a PGM header (with comments) may take
+CHUNK_CELLS = 1 << 20        # cells converted at a time (bounds the index temporaries)
+CELL_INDEX_BOUND = float(1 << 62)  # |cell index| clip: far outside any grid, inside int64
+
 
 class MapLoadError(ValueError):
-    """A map file or its YAML description is missing, malformed or inconsistent."""
+    """A map file or its YAML description is missing, malformed, inconsistent or too large."""
+
+
+@dataclass(frozen=True)
+class MapLimits:
+    """Bounds a map file must keep before it is decoded (cells, image and YAML bytes)."""
+
+    max_cells: int = MAX_CELLS
+    max_image_bytes: int = MAX_IMAGE_BYTES
+    max_yaml_bytes: int = MAX_YAML_BYTES
+
+
+def resolution_error(resolution) -> Optional[str]:
+    """Why ``resolution`` [m/cell] is unusable, or None.
+
+    It must be finite and within RESOLUTION_RANGE: 1e-300 passes ``> 0`` but is 0 as
+    float32 (the message type) and overflows cell indices.
+    """
+    lo, hi = RESOLUTION_RANGE
+    try:
+        res = float(resolution)
+    except (TypeError, ValueError):
+        return f'resolution must be a number [m/cell], got {resolution!r}'
+    if not (math.isfinite(res) and lo <= res <= hi):
+        return f'resolution must be > 0 and within [{lo:g}, {hi:g}] m/cell, got {res!r}'
+    return None
+
+
+def origin_error(origin) -> Optional[str]:
+    """Why ``origin`` (x [m], y [m], yaw [rad]) is unusable, or None (finite, |x|, |y| bounded)."""
+    if len(origin) != 3 or not all(math.isfinite(v) for v in origin):
+        return f'origin must be finite [x, y, yaw], got {list(origin)}'
+    if max(abs(origin[0]), abs(origin[1])) > MAX_COORDINATE:
+        return f'origin {list(origin)[:2]} lies more than {MAX_COORDINATE:g} m from 0'
+    return None
+
+
+def extent_error(shape, resolution: float) -> Optional[str]:
+    """Why a grid of ``shape`` (rows, cols) at ``resolution`` [m/cell] is too large, or None."""
+    extent = max(shape) * resolution if len(shape) else 0.0
+    if extent > MAX_COORDINATE:
+        return f'the map spans {extent:g} m, more than {MAX_COORDINATE:g} m'
+    return None
 
 
 @dataclass
@@ -53,57 +110,29 @@ class OccupancyGrid:
         if self.data.ndim != 2:
             raise MapLoadError(f'occupancy data must be 2-D, got shape {self.data.shape}')
         res = float(self.resolution)
-        if not math.isfinite(res) or res <= 0.0:
-            raise MapLoadError(f'resolution must be a positive number of metres, got {res}')
+        error = resolution_error(res) or extent_error(self.data.shape, res)
+        if error:
+            raise MapLoadError(error)
         self.resolution = res
         origin = tuple(float(v) for v in self.origin)
         if len(origin) == 2:
             origin = origin + (0.0,)
-        if len(origin) != 3 or not all(math.isfinite(v) for v in origin):
-            raise MapLoadError(f'origin must be finite [x, y, yaw], got {self.origin}')
+        error = origin_error(origin)
+        if error:
+            raise MapLoadError(error)
         self.origin = origin
         self._cos = math.cos(origin[2])
         self._sin = math.sin(origin[2])
 
     # ------------------------------------------------------------------ loading
     @classmethod
-    def from_yaml(cls, path: str) -> 'OccupancyGrid':
-        """Load a Nav2 map_server map (YAML + image); the image path is relative to the YAML."""
-        if not os.path.isfile(path):
-            raise MapLoadError(f'map YAML not found: {path}')
-        try:
-            with open(path, 'r') as f:
-                meta = yaml.safe_load(f)
-        except (yaml.YAMLError, UnicodeDecodeError) as exc:
-            raise MapLoadError(f'map YAML {path} is not valid YAML: {exc}') from exc
-        if not isinstance(meta, dict):
-            raise MapLoadError(f'map YAML {path} must be a mapping, got {type(meta).__name__}')
-        for key in ('image', 'resolution', 'origin'):
-            if key not in meta:
-                raise MapLoadError(f'map YAML {path} has no "{key}" key')
-        image = os.path.join(os.path.dirname(os.path.abspath(path)), str(meta['image']))
-        mode = str(meta.get('mode', 'trinary')).strip().lower()
-        if mode not in MODES:
-            raise MapLoadError(f'map YAML {path}: mode "{mode}" is not one of {MODES}')
-        try:
-            resolution = float(meta['resolution'])
-            origin = [float(v) for v in meta['origin']]
-            negate = int(meta.get('negate', 0))
-            occ_th = float(meta.get('occupied_thresh', 0.65))
-            free_th = float(meta.get('free_thresh', 0.25))
-        except (TypeError, ValueError) as exc:
-            raise MapLoadError(f'map YAML {path} has a non-numeric field: {exc}') from exc
-        if not resolution > 0.0:
-            raise MapLoadError(f'map YAML {path}: resolution must be > 0, got {resolution}')
-        if len(origin) != 3:
-            raise MapLoadError(f'map YAML {path}: origin must be [x, y, yaw], got {origin}')
-        if not 0.0 <= free_th < occ_th <= 1.0:
-            raise MapLoadError(
-                f'map YAML {path}: thresholds must satisfy 0 <= free_thresh < occupied_thresh'
-                f' <= 1, got free_thresh={free_th}, occupied_thresh={occ_th}')
-        pixels, alpha = read_image(image)
-        data = pixels_to_occupancy(pixels, alpha, mode, negate, occ_th, free_th)
-        return cls(np.flipud(data), resolution, tuple(origin))
+    def from_yaml(cls, path: str, limits: 'MapLimits' = None) -> 'OccupancyGrid':
+        """Load a Nav2 map_server map (YAML + image); the image path is relative to the YAML.
+
+        Raises MapLoadError with the reason for a missing, malformed or oversized file
+        (``limits``, default :class:`MapLimits`).
+        """
+        return MapFile.read(path, limits).decode()
 
     def to_yaml(self, path: str) -> str:
         """Save as a map_server map (YAML + binary PGM beside it), as Nav2's map_saver does.
@@ -157,8 +186,9 @@ class OccupancyGrid:
     def world_to_cell(self, points) -> np.ndarray:
         """Map-frame points (N, 2) [m] -> integer cells (N, 2) as (col, row); may be outside."""
         c = self.world_to_continuous(points)
-        with np.errstate(invalid='ignore'):
-            return np.floor(np.nan_to_num(c, nan=-1.0, posinf=-1.0, neginf=-1.0)).astype(np.int64)
+        c = np.nan_to_num(c, nan=-1.0, posinf=-1.0, neginf=-1.0)
+        # A finite but huge coordinate (1e300 m) must stay outside, not wrap around int64.
+        return np.floor(np.clip(c, -CELL_INDEX_BOUND, CELL_INDEX_BOUND)).astype(np.int64)
 
     def cell_to_world(self, cells) -> np.ndarray:
         """Cells (N, 2) as (col, row) -> map-frame coordinates (N, 2) of the cell centres [m]."""
@@ -338,50 +368,275 @@ def traversed_cells(a: np.ndarray, b: np.ndarray):
     return np.concatenate(segs), np.concatenate(cells)
 
 
-# ---------------------------------------------------------------------- images
-def read_image(path: str):
-    """Read a map image as grey levels (H, W) float in 0..255 (row 0 = top) and alpha or None.
+# ---------------------------------------------------------------------- map files
+@dataclass(frozen=True)
+class MapFile:
+    """A map_server YAML read and checked, with its image's size: all but the raster.
 
-    Binary (P5) and ASCII (P2) PGM are parsed here, with a clear error on truncation;
-    PNG and other formats go through Pillow (colour is averaged to grey, as map_server does).
+    :meth:`read` is cheap (a few ms: the YAML within limits, the image header), so a
+    parameter callback can reject a bad file with the reason; :meth:`decode` does the
+    heavy part and may run on a worker thread.
     """
+
+    path: str
+    image: str
+    mode: str
+    resolution: float
+    origin: tuple
+    negate: int
+    occupied_thresh: float
+    free_thresh: float
+    width: int
+    height: int
+    limits: MapLimits = MapLimits()
+
+    @classmethod
+    def read(cls, path: str, limits: Optional[MapLimits] = None) -> 'MapFile':
+        """Read and check the YAML at ``path`` and the header of its image; MapLoadError if bad."""
+        limits = limits or MapLimits()
+        meta = _read_map_yaml(path, limits)
+        for key in ('image', 'resolution', 'origin'):
+            if key not in meta:
+                raise MapLoadError(f'map YAML {path} has no "{key}" key')
+        if not isinstance(meta['image'], str) or not meta['image'].strip():
+            raise MapLoadError(f'map YAML {path}: image must be a file name, '
+                               f'got {_brief(meta["image"])}')
+        image = os.path.join(os.path.dirname(os.path.abspath(path)), meta['image'])
+        mode = meta.get('mode', 'trinary')
+        if not isinstance(mode, str) or mode.strip().lower() not in MODES:
+            raise MapLoadError(f'map YAML {path}: mode {_brief(mode)} is not one of {MODES}')
+        origin = meta['origin']
+        if not isinstance(origin, list) or len(origin) != 3:
+            raise MapLoadError(f'map YAML {path}: origin must be [x, y, yaw], '
+                               f'got {_brief(origin)}')
+        try:
+            resolution = _number(meta['resolution'])
+            origin = tuple(_number(v) for v in origin)
+            negate = int(_number(meta.get('negate', 0)))
+            occ_th = _number(meta.get('occupied_thresh', 0.65))
+            free_th = _number(meta.get('free_thresh', 0.25))
+        except (TypeError, ValueError) as exc:
+            raise MapLoadError(f'map YAML {path} has a non-numeric field: {exc}') from exc
+        error = resolution_error(resolution) or origin_error(origin)
+        if error:
+            raise MapLoadError(f'map YAML {path}: {error}')
+        if not 0.0 <= free_th < occ_th <= 1.0:
+            raise MapLoadError(
+                f'map YAML {path}: thresholds must satisfy 0 <= free_thresh < occupied_thresh'
+                f' <= 1, got free_thresh={free_th}, occupied_thresh={occ_th}')
+        width, height = probe_image(image, limits)
+        error = extent_error((height, width), resolution)
+        if error:
+            raise MapLoadError(f'map {path}: {error}')
+        return cls(path, image, mode.strip().lower(), resolution, origin, negate, occ_th,
+                   free_th, width, height, limits)
+
+    def decode(self) -> OccupancyGrid:
+        """Decode the image into an OccupancyGrid (int8, ROS row order); MapLoadError if bad.
+
+        Memory-lean: the raster is read as integer grey levels and mapped through a
+        per-level table, one bounded chunk of rows at a time, never as float64 images.
+        """
+        levels, grey, alpha = read_levels(self.image, self.limits)
+        if levels.shape != (self.height, self.width):
+            raise MapLoadError(f'map image {self.image} changed while loading')
+        table = pixels_to_occupancy(grey, None, self.mode, self.negate,
+                                    self.occupied_thresh, self.free_thresh)
+        h, w = levels.shape
+        data = np.empty((h, w), dtype=np.int8)
+        rows = max(1, CHUNK_CELLS // max(w, 1))
+        # Image row 0 is the top; grid row 0 is the bottom (at the origin): fill flipped.
+        for r0 in range(0, h, rows):
+            r1 = min(h, r0 + rows)
+            chunk = table[levels[r0:r1]]
+            if alpha is not None and self.mode == 'scale':
+                chunk[alpha[r0:r1] < 255] = UNKNOWN
+            data[h - r1:h - r0] = chunk[::-1]
+        return OccupancyGrid(data, self.resolution, self.origin)
+
+
+def _brief(value, limit: int = 60) -> str:
+    """A short repr of a YAML value (never the full expansion of a nested structure)."""
+    if isinstance(value, (list, dict)):
+        return f'a {type(value).__name__} of {len(value)} items'
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + '...'
+
+
+def _number(value) -> float:
+    """``value`` as a float; lists, mappings and None are rejected (TypeError)."""
+    if value is None or isinstance(value, (list, dict)):
+        raise TypeError(f'expected a number, got {_brief(value)}')
+    return float(value)
+
+
+def _read_map_yaml(path: str, limits: MapLimits) -> dict:
+    """The mapping in a map YAML, checked for size, nesting and alias expansion first."""
+    _check_file(path, 'map YAML', limits.max_yaml_bytes)
+    try:
+        with open(path, 'rb') as f:
+            text = f.read(limits.max_yaml_bytes + 1).decode('utf-8')
+        _check_yaml_shape(text)
+        meta = yaml.safe_load(text)
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise MapLoadError(f'map YAML {path} is not valid YAML: {exc}') from exc
+    except _YamlTooLarge as exc:
+        raise MapLoadError(f'map YAML {path} is rejected: {exc}') from exc
+    if not isinstance(meta, dict):
+        raise MapLoadError(f'map YAML {path} must be a mapping, got {type(meta).__name__}')
+    return meta
+
+
+def _check_file(path: str, what: str, max_bytes: int) -> int:
+    """The size [bytes] of the file ``path``; MapLoadError if missing or over ``max_bytes``."""
     if not os.path.isfile(path):
-        raise MapLoadError(f'map image not found: {path}')
+        raise MapLoadError(f'{what} not found: {path}')
+    size = os.path.getsize(path)
+    if size > max_bytes:
+        raise MapLoadError(f'{what} {path} is {size} bytes, more than the limit of {max_bytes}')
+    return size
+
+
+class _YamlTooLarge(Exception):
+    pass
+
+
+def _check_yaml_shape(text: str):
+    """Raise _YamlTooLarge for nesting beyond MAX_YAML_DEPTH or expansion beyond MAX_YAML_NODES.
+
+    Walks the parser's events (no objects are built) and counts every node with aliases
+    expanded, so a "billion laughs" document is refused after MAX_YAML_NODES steps
+    instead of being expanded by whoever formats or walks the loaded value.
+    """
+    open_counts = []   # [nodes so far, anchor] per open collection
+    anchors = {}       # anchor -> expanded node count
+    total = 0
+
+    def finish(count, anchor):
+        nonlocal total
+        if anchor is not None:
+            anchors[anchor] = count
+        if open_counts:
+            open_counts[-1][0] += count
+            count = open_counts[-1][0]
+        else:
+            total += count
+            count = total
+        if count > MAX_YAML_NODES:
+            raise _YamlTooLarge(f'more than {MAX_YAML_NODES} YAML nodes with aliases '
+                                'expanded (an alias bomb?)')
+
+    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+        if isinstance(event, yaml.ScalarEvent):
+            finish(1, event.anchor)
+        elif isinstance(event, yaml.AliasEvent):
+            finish(anchors.get(event.anchor, 1), None)
+        elif isinstance(event, yaml.CollectionStartEvent):
+            open_counts.append([1, event.anchor])
+            if len(open_counts) > MAX_YAML_DEPTH:
+                raise _YamlTooLarge(f'nested deeper than {MAX_YAML_DEPTH} levels')
+        elif isinstance(event, yaml.CollectionEndEvent):
+            finish(*open_counts.pop())
+
+
+# ---------------------------------------------------------------------- images
+def probe_image(path: str, limits: Optional[MapLimits] = None):
+    """``(width, height)`` of a map image from its header, checked against ``limits``.
+
+    Raises MapLoadError for a missing, oversized, truncated (binary PGM) or unreadable
+    file, or one with more cells than ``limits.max_cells``. Reads only the header.
+    """
+    limits = limits or MapLimits()
+    size = _check_file(path, 'map image', limits.max_image_bytes)
     with open(path, 'rb') as f:
-        head = f.read(2)
-    if head in (b'P5', b'P2'):
-        return _read_pgm(path), None
+        head = f.read(HEADER_BYTES)
+    if head[:2] in (b'P5', b'P2'):
+        magic, width, height, maxval, pos = _pgm_header(head, path)
+        _check_cells(path, width, height, limits)
+        if magic == b'P5':
+            need = width * height * (2 if maxval > 255 else 1)
+            if size - pos < need:
+                raise MapLoadError(f'PGM {path} is truncated: {max(0, size - pos)} of {need}'
+                                   ' raster bytes present')
+        return width, height
+    with _open_pillow(path) as img:
+        width, height = img.size
+    _check_cells(path, width, height, limits)
+    return width, height
+
+
+def _check_cells(path, width, height, limits):
+    if width * height > limits.max_cells:
+        raise MapLoadError(f'map image {path} is {width} x {height} = {width * height} cells, '
+                           f'more than the limit of {limits.max_cells} (max_map_cells)')
+
+
+def _open_pillow(path):
+    """Open ``path`` with Pillow (header only); decompression bombs become MapLoadError."""
     try:
         from PIL import Image, UnidentifiedImageError
     except ImportError as exc:  # pragma: no cover - Pillow comes with matplotlib
         raise MapLoadError(f'cannot read {path}: only PGM is supported without Pillow') from exc
     try:
-        with Image.open(path) as img:
-            img.load()
-            arr = np.asarray(img.convert('RGBA') if img.mode not in ('L', 'I', 'I;16')
-                             else img, dtype=np.float64)
-            mode = img.mode
-    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+        return Image.open(path)
+    except Image.DecompressionBombError as exc:
+        raise MapLoadError(f'map image {path} is too large: {exc}') from exc
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise MapLoadError(f'map image {path} is not a readable image: {exc}') from exc
-    if arr.ndim == 2:
-        scale = 255.0 / 65535.0 if mode in ('I', 'I;16') else 1.0
-        return arr * scale, None
-    grey = arr[:, :, :3].mean(axis=2)
-    alpha = arr[:, :, 3] if 'A' in mode else None
-    return grey, alpha
 
 
-def _read_pgm(path: str) -> np.ndarray:
+def read_levels(path: str, limits: Optional[MapLimits] = None):
+    """Read a map image as integer levels, the grey value of each level, and alpha.
+
+    Returns ``(levels, grey, alpha)``: ``levels`` (H, W) uint8 or uint16 with row 0 the
+    top row, ``grey[level]`` its grey value in 0..255 (float; colour averages R, G and
+    B, as map_server does; 16-bit scales by 255 / 65535) and ``alpha`` (H, W) uint8 or
+    None. Binary (P5) and ASCII (P2) PGM are parsed here, other formats by Pillow.
+    """
+    probe_image(path, limits)
     with open(path, 'rb') as f:
-        raw = f.read()
+        head = f.read(2)
+    if head in (b'P5', b'P2'):
+        return _read_pgm(path) + (None,)
+    with _open_pillow(path) as img:
+        try:
+            img.load()
+            return _pillow_levels(img)
+        except (OSError, SyntaxError, ValueError) as exc:
+            raise MapLoadError(f'map image {path} is not a readable image: {exc}') from exc
+
+
+def _pillow_levels(img):
+    mode = img.mode
+    width, height = img.size
+    if mode == 'L':
+        return np.asarray(img, dtype=np.uint8), np.arange(256, dtype=np.float64), None
+    if mode in ('I', 'I;16', 'I;16B', 'I;16L', 'I;16N'):
+        levels = np.clip(np.asarray(img), 0, 65535).astype(np.uint16)
+        return levels, np.arange(65536, dtype=np.float64) * (255.0 / 65535.0), None
+    # Colour (and palette, 1-bit, ...): the sum R + G + B is the level, grey = sum / 3.
+    levels = np.empty((height, width), dtype=np.uint16)
+    alpha = np.empty((height, width), dtype=np.uint8) if 'A' in mode else None
+    rows = max(1, CHUNK_CELLS // max(width, 1))
+    for r0 in range(0, height, rows):
+        r1 = min(height, r0 + rows)
+        rgba = np.asarray(img.crop((0, r0, width, r1)).convert('RGBA'), dtype=np.uint8)
+        levels[r0:r1] = rgba[:, :, :3].sum(axis=2, dtype=np.uint16)
+        if alpha is not None:
+            alpha[r0:r1] = rgba[:, :, 3]
+    return levels, np.arange(766, dtype=np.float64) / 3.0, alpha
+
+
+def _pgm_header(raw: bytes, path: str):
+    """Parse a PGM header: ``(magic, width, height, maxval, offset of the raster)``."""
     tokens = []
     pos = 0
-    # Header: magic, width, height, maxval, separated by whitespace, '#' comments allowed.
+    # Magic, width, height, maxval, separated by whitespace, '#' comments allowed.
     while len(tokens) < 4:
         while pos < len(raw) and raw[pos:pos + 1].isspace():
             pos += 1
         if pos >= len(raw):
-            raise MapLoadError(f'PGM {path} is truncated in its header')
+            break
         if raw[pos:pos + 1] == b'#':
             while pos < len(raw) and raw[pos:pos + 1] not in (b'\n', b'\r'):
                 pos += 1
@@ -390,33 +645,63 @@ def _read_pgm(path: str) -> np.ndarray:
         while pos < len(raw) and not raw[pos:pos + 1].isspace() and raw[pos:pos + 1] != b'#':
             pos += 1
         tokens.append(raw[start:pos])
-    magic = tokens[0]
+    if len(tokens) < 4 or pos >= len(raw):
+        if len(raw) >= HEADER_BYTES:
+            raise MapLoadError(f'PGM {path} has a header longer than {HEADER_BYTES} bytes')
+        raise MapLoadError(f'PGM {path} is truncated in its header')
     try:
         width, height, maxval = (int(t) for t in tokens[1:])
     except ValueError as exc:
         raise MapLoadError(f'PGM {path} has a malformed header: {tokens}') from exc
     if width <= 0 or height <= 0 or not 0 < maxval < 65536:
         raise MapLoadError(f'PGM {path} has invalid size {width}x{height} or maxval {maxval}')
-    count = width * height
-    if magic == b'P5':
-        pos += 1  # exactly one whitespace byte separates the header from the raster
-        dtype = np.dtype('>u2') if maxval > 255 else np.dtype(np.uint8)
-        need = count * dtype.itemsize
-        body = raw[pos:pos + need]
-        if len(body) < need:
-            raise MapLoadError(
-                f'PGM {path} is truncated: {len(body)} of {need} raster bytes present')
-        values = np.frombuffer(body, dtype=dtype).astype(np.float64)
-    else:
+    # Exactly one whitespace byte separates the header from the raster.
+    return tokens[0], width, height, maxval, pos + 1
+
+
+def _read_pgm(path: str):
+    """Levels (H, W) and grey per level of a binary (P5) or ASCII (P2) PGM."""
+    with open(path, 'rb') as f:
+        magic, width, height, maxval, pos = _pgm_header(f.read(HEADER_BYTES), path)
+        f.seek(pos)
+        count = width * height
+        if magic == b'P5':
+            dtype = np.dtype('>u2') if maxval > 255 else np.dtype(np.uint8)
+            values = np.fromfile(f, dtype=dtype, count=count)
+            if len(values) < count:
+                raise MapLoadError(f'PGM {path} is truncated: {len(values) * dtype.itemsize}'
+                                   f' of {count * dtype.itemsize} raster bytes present')
+            values = values.astype(np.uint16 if maxval > 255 else np.uint8, copy=False)
+        else:
+            values = _ascii_pixels(f.read(), count, maxval, path)
+    # A level above maxval is malformed but possible in P5: the table covers the dtype.
+    grey = np.arange(256 if maxval <= 255 else 65536, dtype=np.float64) * (255.0 / maxval)
+    return values.reshape(height, width), grey
+
+
+def _ascii_pixels(body: bytes, count: int, maxval: int, path: str) -> np.ndarray:
+    """The first ``count`` pixels of an ASCII PGM raster, parsed a bounded chunk at a time."""
+    out = np.empty(count, dtype=np.uint16)
+    filled = start = 0
+    space = re.compile(rb'\s')
+    while filled < count and start < len(body):
+        end = min(len(body), start + 8 * CHUNK_CELLS)
+        if end < len(body):
+            match = space.search(body, end)  # never split a number
+            end = match.start() if match else len(body)
         try:
-            values = np.array(raw[pos:].split(), dtype=np.float64)
+            chunk = np.array(body[start:end].split(), dtype=np.int64)
         except ValueError as exc:
             raise MapLoadError(f'ASCII PGM {path} has a non-numeric pixel') from exc
-        if len(values) < count:
-            raise MapLoadError(
-                f'PGM {path} is truncated: {len(values)} of {count} pixels present')
-        values = values[:count]
-    return values.reshape(height, width) * (255.0 / maxval)
+        chunk = chunk[:count - filled]
+        if len(chunk) and (chunk.min() < 0 or chunk.max() > maxval):
+            raise MapLoadError(f'ASCII PGM {path} has a pixel outside 0..{maxval}')
+        out[filled:filled + len(chunk)] = chunk
+        filled += len(chunk)
+        start = end
+    if filled < count:
+        raise MapLoadError(f'PGM {path} is truncated: {filled} of {count} pixels present')
+    return out
 
 
 def pixels_to_occupancy(pixels, alpha, mode, negate, occupied_thresh, free_thresh):
