@@ -27,6 +27,8 @@ EXECUTABLES = {
     'stack': 'mdp_planner.bringup:main',
     'train': 'mdp_planner.tools.train:main',
     'render': 'mdp_planner.tools.render:main',
+    'record_bag': 'mdp_planner.tools.bag:main',
+    'live_view': 'mdp_planner.tools.live_view:main',
 }
 
 setup(

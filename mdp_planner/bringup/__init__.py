@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import os
 import signal
 import subprocess
@@ -64,9 +65,22 @@ def parse_args(argv=None):
     p.add_argument('--serve', action='store_true',
                    help='only run the nodes (no goal, no record) until --timeout or Ctrl-C')
     p.add_argument('--quiet', action='store_true', help='no progress line')
+    p.add_argument('--verbose', action='store_true',
+                   help='every node log line on the terminal too (default: warnings and '
+                   'errors there, everything in the log file)')
+    p.add_argument('--log-dir', default='',
+                   help='folder for stack.log (default: beside --record, else a new folder '
+                   'under ~/.ros/log)')
+    p.add_argument('--bag', default='', metavar='DIR',
+                   help='record every topic into this new rosbag2 (MCAP) folder')
+    p.add_argument('--foxglove', action='store_true',
+                   help='serve a Foxglove WebSocket live view while the stack runs')
+    p.add_argument('--foxglove-port', type=int, default=8765, help='port of the live view')
     args = p.parse_args(argv)
     if args.demo:
         args.demo_blocker = True
+    if args.bag and Path(args.bag).exists():
+        p.error(f'--bag {args.bag} exists already; a bag goes into a new folder')
     return args
 
 
@@ -114,7 +128,8 @@ def node_command(name: str, params_file: str, overrides: dict) -> list:
 
 def start_processes(args, overrides) -> list:
     """Start every node in its own Python process; return the Popen handles."""
-    return [subprocess.Popen(node_command(name, args.params_file, overrides[name]),
+    quiet = [] if args.verbose else ['--disable-stdout-logs']
+    return [subprocess.Popen(node_command(name, args.params_file, overrides[name]) + quiet,
                              stdout=subprocess.DEVNULL, start_new_session=True)
             for name in args.nodes]
 
@@ -131,26 +146,64 @@ def make_nodes(names, overrides) -> list:
     return nodes
 
 
+def start_tap(args, record):
+    """The bag recorder and the live view the options ask for, as one process (or None)."""
+    if not (args.bag or args.foxglove):
+        return None
+    cmd = [sys.executable, '-m', 'mdp_planner.tools.topics']
+    if args.bag:
+        cmd += ['--bag', args.bag, '--settings', json.dumps({
+            'map': record.map, 'start': record.start, 'goal': record.goal,
+            'blocker_size': record.blocker_size, 'goal_tolerance': record.goal_tolerance})]
+    if args.foxglove:
+        cmd += ['--foxglove-port', str(args.foxglove_port)]
+        print(f'Foxglove live view on ws://localhost:{args.foxglove_port}', flush=True)
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, start_new_session=True)
+
+
+def stop_tap(tap, args) -> None:
+    """Stop the tap process: on SIGINT it writes the bag's metadata and closes the server."""
+    if tap is None:
+        return
+    if tap.poll() is None:
+        os.killpg(tap.pid, signal.SIGINT)
+    try:
+        tap.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        os.killpg(tap.pid, signal.SIGKILL)
+    if args.bag:
+        print(f'bag written to {args.bag}')
+
+
 def run(args) -> RunRecord:
     """Start the stack, drive to the goal, return the record."""
     import rclpy
     from rclpy.parameter import Parameter
 
-    from mdp_planner.nodes.spin import IsolatedExecutors
+    from mdp_planner.bringup.console import Console, LogSink, default_log_dir
     from mdp_planner.bringup.monitor import StackMonitor
+    from mdp_planner.nodes.spin import IsolatedExecutors
 
     map_path = str(Path(args.map).resolve()) if args.map else str(package_paths.default_map())
     record = RunRecord(map=map_path, start=list(args.start), goal=list(args.goal),
                        blocker_size=args.blocker_size)
     overrides = node_overrides(args, map_path)
-    rclpy.init(args=['--ros-args', '--params-file', args.params_file])
+    args.log_path = Path(args.log_dir or default_log_dir(args.record)) / 'stack.log'
+    console = Console(show_progress=not args.quiet)
+    console.line(f'node logs: {args.log_path}')
+    rclpy.init(args=['--ros-args', '--params-file', args.params_file]
+               + ([] if args.verbose else ['--disable-stdout-logs']))
+    # Verbose runs print every line through rcutils already; the sink then only files them.
+    log_sink = LogSink(args.log_path, terminal_level=1000 if args.verbose else 30)
     procs = start_processes(args, overrides) if args.processes else []
-    nodes = [] if args.processes else make_nodes(args.nodes, overrides)
+    nodes = [log_sink] + ([] if args.processes else make_nodes(args.nodes, overrides))
+    monitor = None
     if not args.serve:
-        nodes.append(StackMonitor(record, blockers=args.blocker,
-                                  demo_blocker=args.demo_blocker,
-                                  parameter_overrides=[Parameter('use_sim_time', value=True)]))
-    monitor = nodes[-1] if not args.serve else None
+        monitor = StackMonitor(record, blockers=args.blocker, demo_blocker=args.demo_blocker,
+                               goal_subscribers=2 if args.bag else 1,
+                               parameter_overrides=[Parameter('use_sim_time', value=True)])
+        nodes.append(monitor)
+    tap = start_tap(args, record)
     executors = IsolatedExecutors(nodes)
     executors.start()
     wall0 = time.monotonic()
@@ -161,9 +214,10 @@ def run(args) -> RunRecord:
                 monitor.done.wait(0.05)
             else:
                 time.sleep(0.05)
-            if monitor and not args.quiet and time.monotonic() - last_print > 0.5:
+            console.drain(log_sink)
+            if monitor and time.monotonic() - last_print > 0.5:
                 last_print = time.monotonic()
-                print('\r' + monitor.progress_line().ljust(79), end='', flush=True)
+                console.progress(monitor.progress_line())
             if any(p.poll() is not None for p in procs):
                 record.events.append('a node process exited early')
                 break
@@ -175,8 +229,9 @@ def run(args) -> RunRecord:
         record.events.append('interrupted')
     finally:
         record.wall_time = time.monotonic() - wall0
-        if monitor and not args.quiet:
-            print('\r' + monitor.progress_line().ljust(79))
+        console.drain(log_sink)
+        if monitor:
+            console.end_progress(monitor.progress_line())
         executors.shutdown()
         for proc in procs:
             if proc.poll() is None:
@@ -187,6 +242,8 @@ def run(args) -> RunRecord:
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
         rclpy.try_shutdown()
+        console.drain(log_sink)
+        stop_tap(tap, args)
     return record
 
 
@@ -206,6 +263,7 @@ def main(argv=None):
     args = parse_args(argv)
     record = run(args)
     if args.serve:
+        print(f'node logs: {args.log_path}')
         return
     print(format_table(record.summary()))
     if args.record:
@@ -215,6 +273,7 @@ def main(argv=None):
         from mdp_planner.tools.render import render
         render(record, args.png)
         print(f'picture written to {args.png}')
+    print(f'node logs: {args.log_path}')
     sys.exit(0 if record.success else 1)
 
 

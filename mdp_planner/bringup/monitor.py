@@ -32,7 +32,8 @@ ETA_WINDOW = 5.0  # [s] sim time over which the progress line averages the speed
 class StackMonitor(Node):
     """Drive one goal through the stack and keep the record."""
 
-    def __init__(self, record: RunRecord, blockers=(), demo_blocker=False, **kwargs):
+    def __init__(self, record: RunRecord, blockers=(), demo_blocker=False, goal_subscribers=1,
+                 **kwargs):
         super().__init__('stack_monitor', **kwargs)
         self.params = ParameterSet(self, [
             Param('goal_tolerance', 0.3, 'Distance to the goal [m] that counts as arrived',
@@ -45,6 +46,8 @@ class StackMonitor(Node):
         self.lock = threading.Lock()
         self.blockers = [list(b) for b in blockers]
         self.demo_blocker = demo_blocker
+        # The planner, and a recorder that must not miss the goal.
+        self.goal_subscribers = goal_subscribers
         self.have_map = False
         self.pose = None
         self.goal_sent = False
@@ -139,7 +142,7 @@ class StackMonitor(Node):
     def timer_callback(self):
         if not self.goal_sent:
             ready = (self.have_map and self.pose is not None and self.record.roadmap is not None
-                     and self.goal_pub.get_subscription_count() > 0)
+                     and self.goal_pub.get_subscription_count() >= self.goal_subscribers)
             if ready:
                 self.send_goal()
             return
