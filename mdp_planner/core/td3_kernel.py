@@ -4,9 +4,9 @@
 the kernels autograd calls in the same layouts (so the numbers are the same), but without
 building a graph or allocating tensors: activations and gradients go to buffers allocated
 once per batch size, weight gradients straight into ``.grad``. On the LunarLander networks
-([400, 300], batch 256, one thread) an update takes 1.13-1.18x less CPU time than with
-autograd (``benchmarks/td3.py --parts update``). :func:`subnormals_flushed` is the other
-CPU speed measure.
+([400, 300], batch 256, one thread) an update took 1.11-1.18x less CPU time than with
+autograd in three runs (``benchmarks/td3.py --parts update``). :func:`subnormals_flushed`
+is the other CPU speed measure.
 """
 
 from __future__ import annotations
