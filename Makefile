@@ -11,9 +11,15 @@ export PYTHONUNBUFFERED := 1
 $(PY):
 	$(PYTHON) -m venv $(VENV)
 
-$(VENV)/.runtime: requirements.txt setup.py setup.cfg package.xml | $(PY)
+# tf2_msgs and nav2_msgs are generated from interfaces/ (skipped where a distro has them);
+# a failed build is reported and the stack then runs without TF and the Nav2 actions.
+INTERFACES := requirements-interfaces.txt mdp_planner/tools/build_interfaces.py \
+	$(shell find interfaces -type f ! -name "*.md")
+
+$(VENV)/.runtime: requirements.txt setup.py setup.cfg package.xml $(INTERFACES) | $(PY)
 	$(PIP) install -q -r requirements.txt
 	$(PIP) install -q --no-deps --no-build-isolation -e .
+	$(PY) mdp_planner/tools/build_interfaces.py --keep-going
 	touch $@
 
 $(VENV)/.test: requirements-test.txt $(VENV)/.runtime
