@@ -1,19 +1,24 @@
 """map_node spun for real: latched map and roadmap, runtime map changes, bad input."""
 
+import time
+
 import numpy as np
 import pytest
 from conftest import DEFAULT_MAP, MAPS, spin_until
+from PIL import Image
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from rcl_interfaces.msg import Log
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from visualization_msgs.msg import MarkerArray
 
-from mdp_planner.core.occupancy import OccupancyGrid
+from mdp_planner.core.occupancy import MapLoadError, OccupancyGrid
 from mdp_planner.core.roadmap import Roadmap
 from mdp_planner.nodes.conversions import (grid_to_msg, markers_to_graph, msg_to_grid,
                                            roadmap_to_markers)
+from mdp_planner.nodes.parameters import ParameterError
 from mdp_planner.nodes.qos import LATCHED
+from test_occupancy import ALIAS_BOMB, png_of_one_colour
 
 
 class Inbox:
@@ -290,3 +295,96 @@ def test_auto_sample_count_grows_with_free_area():
     large = auto_samples(OccupancyGrid.from_yaml(str(MAPS / 'warehouse.yaml')), 0.2, False)
     assert AUTO_RANGE[0] <= small < large <= AUTO_RANGE[1]
     assert 500 < small < 1000 and 5000 < large < 9000
+
+
+def corrupt_png(tmp_path, name='corrupt'):
+    """A map whose PNG header is fine but whose pixel data is garbage; returns its YAML."""
+    pixels = np.random.default_rng(0).integers(0, 256, (300, 300)).astype(np.uint8)
+    Image.fromarray(pixels).save(tmp_path / f'{name}.png')
+    raw = bytearray((tmp_path / f'{name}.png').read_bytes())
+    for i in range(len(raw) // 3, len(raw) // 3 + 200):
+        raw[i] ^= 0x55
+    (tmp_path / f'{name}.png').write_bytes(bytes(raw))
+    path = tmp_path / f'{name}.yaml'
+    path.write_text(f'image: {name}.png\nresolution: 0.05\norigin: [0, 0, 0]\n')
+    return str(path)
+
+
+def test_hostile_map_files_are_rejected_in_the_set_call(executor, map_node, tmp_path):
+    maps = Inbox(listener(executor, 'listener_hostile'), OccupancyGridMsg, 'map')
+    assert spin_until(executor, lambda: maps.last is not None, timeout=10.0)
+    png_of_one_colour(tmp_path / 'bomb.png', 20000, 20000)
+    (tmp_path / 'bomb.yaml').write_text('image: bomb.png\nresolution: 0.05\norigin: [0, 0, 0]\n')
+    (tmp_path / 'm.pgm').write_bytes(b'P5\n2 2\n255\n' + bytes(4))
+    (tmp_path / 'alias.yaml').write_text(
+        ALIAS_BOMB + 'image: *i\nresolution: 0.05\norigin: [0, 0, 0]\n')
+    (tmp_path / 'mode.yaml').write_text(
+        ALIAS_BOMB + 'image: m.pgm\nmode: *i\nresolution: 0.05\norigin: [0, 0, 0]\n')
+    (tmp_path / 'tiny.yaml').write_text('image: m.pgm\nresolution: 1e-300\norigin: [0, 0, 0]')
+    cases = [('yaml_filename', 'bomb.yaml', 'too large'),
+             ('keepout_filename', 'bomb.yaml', 'too large'),
+             ('yaml_filename', 'alias.yaml', 'alias bomb'),
+             ('yaml_filename', 'mode.yaml', 'alias bomb'),
+             ('yaml_filename', 'tiny.yaml', 'resolution must be > 0 and within'),
+             ('keepout_filename', 'tiny.yaml', 'resolution must be > 0 and within')]
+    for name, file, reason in cases:
+        t0 = time.perf_counter()
+        result = map_node.set_parameters([Parameter(name, value=str(tmp_path / file))])[0]
+        assert time.perf_counter() - t0 < 2.0, (name, file)
+        assert not result.successful and reason in result.reason, (name, file, result.reason)
+    # A smaller cell limit applies to the next file; the served map stays.
+    assert map_node.set_parameters([Parameter('max_map_cells', value=1000)])[0].successful
+    depot = str(MAPS / 'depot.yaml')
+    result = map_node.set_parameters([Parameter('yaml_filename', value=depot)])[0]
+    assert not result.successful and 'more than the limit of 1000' in result.reason
+    spin_until(executor, lambda: len(maps.messages) > 1, timeout=1.0)
+    assert len(maps.messages) == 1 and map_node.served == ('', '')
+    assert map_node.get_parameter('yaml_filename').value == ''
+    assert map_node.get_parameter('keepout_filename').value == ''
+
+
+def test_large_map_is_decoded_off_the_executor_thread(executor, map_node, tmp_path):
+    maps = Inbox(listener(executor, 'listener_large'), OccupancyGridMsg, 'map')
+    assert spin_until(executor, lambda: maps.last is not None, timeout=10.0)
+    pixels = np.full((3000, 3000), 254, np.uint8)
+    pixels[::100] = 0
+    Image.fromarray(pixels).save(tmp_path / 'large.png')
+    path = tmp_path / 'large.yaml'
+    path.write_text('image: large.png\nresolution: 0.05\norigin: [0, 0, 0]\n')
+    t0 = time.perf_counter()
+    assert map_node.set_parameters([Parameter('yaml_filename', value=str(path))])[0].successful
+    # The call only checks the YAML and the image header; decoding 9 M cells takes ~1 s.
+    assert time.perf_counter() - t0 < 0.3
+    assert spin_until(executor, lambda: maps.last.info.width == 3000, timeout=20.0)
+    assert map_node.grid.width == 3000 and map_node.served[0] == str(path)
+    assert (msg_to_grid(maps.last).data == 100).sum() == (pixels == 0).sum()
+
+
+def test_decode_failure_keeps_the_old_map_and_resets_the_parameter(executor, map_node, tmp_path):
+    io = listener(executor, 'listener_corrupt')
+    log, maps = Rosout(io), Inbox(io, OccupancyGridMsg, 'map')
+    assert spin_until(executor, lambda: maps.last is not None, timeout=10.0)
+    path = corrupt_png(tmp_path)
+    # The header is fine, so the set call accepts the file; the decoder then fails.
+    assert map_node.set_parameters([Parameter('yaml_filename', value=path)])[0].successful
+    assert spin_until(executor, lambda: map_node.get_parameter('yaml_filename').value == '',
+                      timeout=10.0)
+    assert spin_until(executor, lambda: log.find(Log.ERROR, path, 'not a readable image'))
+    spin_until(executor, lambda: len(maps.messages) > 1, timeout=0.5)
+    assert len(maps.messages) == 1 and map_node.served == ('', '')
+    # It keeps serving requests: a good file afterwards is loaded.
+    good = small_map(tmp_path, 'good')
+    assert map_node.set_parameters([Parameter('yaml_filename', value=good)])[0].successful
+    assert spin_until(executor, lambda: maps.last.info.width == 40, timeout=10.0)
+
+
+def test_unloadable_map_at_startup_stops_the_node(executor, ros, tmp_path):
+    # No silent fall back to the embedded map: the node does not come up.
+    with pytest.raises(ParameterError, match='yaml_filename.*not found'):
+        make_map_node(executor, yaml_filename='/nonexistent/map.yaml')
+    with pytest.raises(ParameterError, match='keepout_filename.*not found'):
+        make_map_node(executor, keepout_filename='/nonexistent/mask.yaml')
+    with pytest.raises(MapLoadError, match='not a readable image'):
+        make_map_node(executor, yaml_filename=corrupt_png(tmp_path))
+    with pytest.raises(MapLoadError, match='keepout mask.*not a readable image'):
+        make_map_node(executor, keepout_filename=corrupt_png(tmp_path, 'mask'))

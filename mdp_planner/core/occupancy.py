@@ -580,7 +580,8 @@ def _open_pillow(path):
     try:
         return Image.open(path)
     except Image.DecompressionBombError as exc:
-        raise MapLoadError(f'map image {path} is too large: {exc}') from exc
+        raise MapLoadError(f'map image {path} is too large (more cells than Pillow '
+                           f'decodes): {exc}') from exc
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise MapLoadError(f'map image {path} is not a readable image: {exc}') from exc
 

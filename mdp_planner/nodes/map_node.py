@@ -2,12 +2,16 @@
 
 ``map``, ``keepout_mask`` (nav_msgs/OccupancyGrid) and ``roadmap``
 (visualization_msgs/MarkerArray, DESIGN.md's contract) are reliable + transient_local. A
-new ``yaml_filename`` that cannot be loaded is rejected with the reason and the old map
-stays; the roadmap is rebuilt off the executor thread after every map or roadmap change.
+map that cannot be loaded at start-up stops the node with the reason. At run time a new
+``yaml_filename`` / ``keepout_filename`` is checked in the set-parameters call (YAML and
+image header, within limits) and decoded off the executor thread; a file that fails
+either way leaves the old map served. The roadmap is rebuilt off the executor thread
+after every map or roadmap change.
 """
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -15,18 +19,20 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from visualization_msgs.msg import MarkerArray
 
 from mdp_planner import package_paths
-from mdp_planner.core.occupancy import MapLoadError, OccupancyGrid
+from mdp_planner.core.occupancy import (MAX_CELLS, MAX_IMAGE_BYTES, MapFile, MapLimits,
+                                        MapLoadError, OccupancyGrid)
 from mdp_planner.core.roadmap import (CONNECTIONS, DEFAULT_SAMPLER, NARROW_FRACTION,
                                       PASSAGE_WIDTH, SAMPLERS, build_prm)
 from mdp_planner.nodes.conversions import grid_to_msg, roadmap_to_markers
-from mdp_planner.nodes.parameters import Param, ParameterSet
+from mdp_planner.nodes.parameters import Param, ParameterError, ParameterSet
 from mdp_planner.nodes.qos import LATCHED
 from mdp_planner.nodes.spin import spin_node
 
-MAP_PARAMS = {'yaml_filename', 'keepout_filename', 'frame_id'}
+MAP_FILES = {'yaml_filename', 'keepout_filename'}  # a change decodes the files again
 AUTO_PER_SQRT_M2 = 200.0     # milestones per sqrt(m^2) of free space (n_samples_by_area)
 AUTO_RANGE = (300, 20000)
 N_SAMPLES = 2000             # fixed milestone count when n_samples_by_area is false
@@ -49,18 +55,42 @@ class MapNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('map_node', **kwargs)
-        self._loaded = {}          # path -> OccupancyGrid, filled by the on-set check
         self._lock = threading.Lock()
         self._generation = 0       # a newer build makes older results stale
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='roadmap')
+        self._loader = ThreadPoolExecutor(max_workers=1, thread_name_prefix='map_load')
+        self._load_generation = 0  # a newer load request makes older results stale
+        self._load_done = None     # (generation, paths, grids or error) from the loader
+        self._reverting = False    # a failed load resets the file parameters: no reload
         self.grid = None
         self.keepout = None
+        self.served = None         # (yaml_filename, keepout_filename) of the served maps
         self.roadmap = None
         self._declared = False     # parameter file errors are logged by ParameterSet itself
         self.map_pub = self.create_publisher(OccupancyGridMsg, 'map', LATCHED)
         self.keepout_pub = self.create_publisher(OccupancyGridMsg, 'keepout_mask', LATCHED)
         self.roadmap_pub = self.create_publisher(MarkerArray, 'roadmap', LATCHED)
-        self.params = ParameterSet(self, [
+        self._loaded_guard = self.create_guard_condition(self._on_load_done)
+        try:
+            self.params = ParameterSet(self, self._parameter_specs(),
+                                       on_change=self._on_params_changed)
+            self._declared = True
+            self._warn_ignored_n_samples()
+            paths = self._file_params()
+            self._apply_maps(paths, self._decode(paths))
+            self._schedule_roadmap()
+        except (MapLoadError, ParameterError) as exc:
+            if isinstance(exc, MapLoadError):  # ParameterSet logged its own errors
+                self.get_logger().error(f'cannot load the map: {exc}; the node cannot start')
+            # No silent fall back to the embedded map: the node does not start.
+            self.destroy_node()
+            raise
+
+    def _parameter_specs(self):
+        return [
+            Param('max_map_cells', MAX_CELLS, 'Most cells a map or keepout image may have; a '
+                  'larger file is rejected before it is decoded (applies to the files '
+                  'loaded from then on)', low=1, high=2**40),
             Param('yaml_filename', '', 'Nav2 map_server YAML of the map; empty = the embedded '
                   'default map (TurtleBot3 sandbox)',
                   check=lambda v: self._check_map('yaml_filename', v)),
@@ -93,21 +123,28 @@ class MapNode(Node):
             Param('max_edge_length', 5.0, 'Longest roadmap edge [m]', low=0.01, high=1000.0),
             Param('seed', 0, 'Random seed of the roadmap (same seed, same roadmap)',
                   low=0, high=2**31 - 1),
-        ], on_change=self._on_params_changed)
-        self._declared = True
-        self._warn_ignored_n_samples()
-        self._load_maps()
-        self._schedule_roadmap()
+        ]
 
     # ------------------------------------------------------------------ parameters
     def _resolve(self, path: str) -> str:
         return str(package_paths.default_map()) if path.strip() == '' else path
 
+    def _limits(self) -> MapLimits:
+        if hasattr(self, 'params'):
+            cells = self.params['max_map_cells']
+        else:  # declaring: max_map_cells comes first, so the file checks see its value
+            cells = (self.get_parameter('max_map_cells').value
+                     if self.has_parameter('max_map_cells') else MAX_CELLS)
+        # A larger cell limit must not be undone by the file size limit (16-bit, ASCII).
+        return MapLimits(max_cells=cells, max_image_bytes=max(MAX_IMAGE_BYTES, 8 * cells))
+
     def _check_map(self, name: str, path: str):
-        """Load the file now so a bad one is rejected with its reason (and never applied)."""
-        resolved = self._resolve(path)
+        """Check the YAML and image header now (ms), so a bad file is rejected with its reason.
+
+        The raster is decoded later, off the executor thread (see :meth:`_on_params_changed`).
+        """
         try:
-            self._loaded[resolved] = OccupancyGrid.from_yaml(resolved)
+            MapFile.read(self._resolve(path), self._limits())
         except (MapLoadError, OSError) as exc:
             if self._declared:
                 # A runtime `ros2 param set` shows the reason only to its caller; the
@@ -118,10 +155,10 @@ class MapNode(Node):
         return None
 
     def _serving(self, name: str) -> str:
+        yaml_filename, keepout = self.served or ('', '')
         if name == 'keepout_filename':
-            current = self.params['keepout_filename']
-            return f'the keepout mask {current}' if current.strip() else 'no keepout mask'
-        return f'the map {self._resolve(self.params["yaml_filename"])}'
+            return f'the keepout mask {keepout}' if keepout.strip() else 'no keepout mask'
+        return f'the map {self._resolve(yaml_filename)}'
 
     def _warn_ignored_n_samples(self, explicit=False):
         """Say so when n_samples was set (``explicit``, or not the default) but has no effect."""
@@ -134,48 +171,99 @@ class MapNode(Node):
     def _on_params_changed(self, names: set):
         if 'n_samples' in names:
             self._warn_ignored_n_samples(explicit=True)
-        if names & MAP_PARAMS:
-            self._load_maps()
-        self._schedule_roadmap()
+        if self._reverting:
+            return  # the file parameters go back to what is served: nothing to load
+        if names & MAP_FILES:
+            self._request_load()
+            names = names - MAP_FILES
+        if 'frame_id' in names and self.served is not None:
+            self._publish_maps()
+        if names:
+            self._schedule_roadmap()
 
     # ------------------------------------------------------------------ maps
-    def _take(self, path: str):
-        resolved = self._resolve(path)
-        grid = self._loaded.pop(resolved, None)
-        return grid if grid is not None else OccupancyGrid.from_yaml(resolved)
+    def _file_params(self):
+        return self.params['yaml_filename'], self.params['keepout_filename']
 
-    def _load_maps(self):
+    def _decode(self, paths):
+        """``(map, keepout or None)`` decoded from the two file names; MapLoadError if bad."""
+        limits = self._limits()
+        yaml_filename, keepout = paths
+        grid = MapFile.read(self._resolve(yaml_filename), limits).decode()
+        mask = None
+        if keepout.strip():
+            try:
+                mask = MapFile.read(keepout, limits).decode()
+            except MapLoadError as exc:
+                raise MapLoadError(f'keepout mask: {exc}') from exc
+        return grid, mask
+
+    def _request_load(self):
+        """Decode the files named by the parameters on the loader thread, then apply them."""
+        self._load_generation += 1
+        self._loader.submit(self._load, self._load_generation, self._file_params())
+
+    def _load(self, generation, paths):
+        t0 = time.perf_counter()
         try:
-            self._publish_maps()
+            result = self._decode(paths)
+        except Exception as exc:  # a failed load must never kill the node nor go unheard
+            result = exc
+        self.get_logger().debug(f'decoded {paths} in {time.perf_counter() - t0:.2f} s')
+        with self._lock:
+            self._load_done = (generation, paths, result)
+        self._loaded_guard.trigger()  # hand the result to the executor thread
+
+    def _on_load_done(self):
+        with self._lock:
+            done, self._load_done = self._load_done, None
+        if done is None:
+            return
+        generation, paths, result = done
+        if generation != self._load_generation:
+            return  # a newer request is being decoded
+        if isinstance(result, Exception):
+            self._revert(paths, result)
+            return
+        self._apply_maps(paths, result)
+        self._schedule_roadmap()
+
+    def _revert(self, paths, exc):
+        """A file passed the check but failed to decode: keep serving the old maps."""
+        self.get_logger().error(
+            f'cannot load yaml_filename={paths[0]!r} keepout_filename={paths[1]!r}: {exc}; '
+            f'still serving {self._serving("yaml_filename")} and '
+            f'{self._serving("keepout_filename")}')
+        served = self.served or ('', '')
+        self._reverting = True
+        try:
+            results = self.set_parameters([
+                Parameter('yaml_filename', value=served[0]),
+                Parameter('keepout_filename', value=served[1])])
         finally:
-            # A set request rejected after its map check passed left its grid here; a later
-            # request for the same path must read the file again, not this stale copy.
-            self._loaded.clear()
+            self._reverting = False
+        if not all(r.successful for r in results):
+            self.get_logger().warning('the parameters could not be reset to the served maps: '
+                                      + '; '.join(r.reason for r in results if r.reason))
+
+    def _apply_maps(self, paths, grids):
+        self.grid, self.keepout = grids
+        self.served = paths
+        self._publish_maps()
 
     def _publish_maps(self):
         frame = self.params['frame_id']
         stamp = self.get_clock().now().to_msg()
-        try:
-            grid = self._take(self.params['yaml_filename'])
-        except (MapLoadError, OSError) as exc:
-            self.get_logger().error(f'cannot load map: {exc}; keeping the previous map')
-            return
-        self.grid = grid
+        grid = self.grid
         self.map_pub.publish(grid_to_msg(grid, frame, stamp))
-        counts = [int((grid.data == v).sum()) for v in (0, 100, -1)]
+        counts = [int(np.count_nonzero(grid.data == v)) for v in (0, 100, -1)]
         self.get_logger().info(
-            f'published map {self._resolve(self.params["yaml_filename"])}: '
+            f'published map {self._resolve(self.served[0])}: '
             f'{grid.width} x {grid.height} cells at {grid.resolution} m, origin '
             f'{grid.origin[:2]}, free/occupied/unknown cells {counts}')
-        keepout_path = self.params['keepout_filename']
-        if keepout_path.strip():
-            try:
-                self.keepout = self._take(keepout_path)
-            except (MapLoadError, OSError) as exc:
-                self.get_logger().error(f'cannot load keepout mask: {exc}')
-                return
+        if self.keepout is not None:
             self.keepout_pub.publish(grid_to_msg(self.keepout, frame, stamp))
-            self.get_logger().info(f'published keepout mask {keepout_path}')
+            self.get_logger().info(f'published keepout mask {self.served[1]}')
 
     # ------------------------------------------------------------------ roadmap
     def _schedule_roadmap(self):
@@ -219,14 +307,22 @@ class MapNode(Node):
             f'published roadmap: {len(roadmap.nodes)} nodes, {len(roadmap.edges)} edges, '
             f'{n_comp} components, built in {elapsed * 1000:.0f} ms')
 
-    def destroy_node(self):
+    def _shutdown_workers(self):
+        self._loader.shutdown(wait=False, cancel_futures=True)
         self._worker.shutdown(wait=False, cancel_futures=True)
+
+    def destroy_node(self):
+        self._shutdown_workers()
         return super().destroy_node()
 
 
 def main(args=None):
-    """Run map_node until interrupted."""
-    spin_node(MapNode, args)
+    """Run map_node until interrupted; exit 1 when the map or a parameter is invalid."""
+    try:
+        spin_node(MapNode, args)
+    except (MapLoadError, ParameterError) as exc:
+        # Already logged by the node; the exit status tells a launcher or the shell.
+        sys.exit(f'map_node: {exc}')
 
 
 if __name__ == '__main__':

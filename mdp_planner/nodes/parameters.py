@@ -2,19 +2,27 @@
 
 Every node lists its parameters as :class:`Param` specs; :class:`ParameterSet` declares
 them with a ``ParameterDescriptor`` (description, range), rejects a bad set request with
-a reason (nothing half-applied) and tells the node which names changed.
+a reason (nothing half-applied) and tells the node which names changed. A bad value in a
+parameter file or override is an error that stops the node (:class:`ParameterError`),
+never a silent fall back to the default.
 """
 
 from __future__ import annotations
 
+import array
 import math
+from collections.abc import Sequence as SequenceABC
 from dataclasses import dataclass
 from typing import Any, Callable, Optional, Sequence
 
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
-from rclpy.exceptions import InvalidParameterValueException
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.parameter import Parameter
+
+
+class ParameterError(ValueError):
+    """A parameter file or override holds a value the node cannot start with."""
 
 
 @dataclass(frozen=True)
@@ -40,8 +48,9 @@ class Param:
         if self.choices:
             text += f" (one of: {', '.join(self.choices)})"
         d = ParameterDescriptor(description=text, read_only=self.read_only)
-        if isinstance(self.default, float):
-            # Accept 1 as well as 1.0 from a YAML file; the value is coerced to float.
+        if isinstance(self.default, (float, list, tuple)):
+            # Accept 1 as well as 1.0 (and [2, 2, 0] for a list of floats) from a YAML file
+            # or `ros2 param set`; the value is coerced to float.
             d.dynamic_typing = True
         if isinstance(self.default, bool):
             return d
@@ -55,6 +64,24 @@ class Param:
                 from_value=float(self.low if self.low is not None else -math.inf),
                 to_value=float(self.high if self.high is not None else math.inf), step=0.0)]
         return d
+
+    def allowed(self) -> str:
+        """What values this parameter takes, in words (for error messages)."""
+        if isinstance(self.default, bool):
+            return 'true or false'
+        if isinstance(self.default, (int, float)):
+            kind = 'a number' if isinstance(self.default, float) else 'an integer'
+            if self.low is None and self.high is None:
+                return kind
+            low = '-inf' if self.low is None else self.low
+            high = 'inf' if self.high is None else self.high
+            return f'{kind} in [{low}, {high}]'
+        if isinstance(self.default, str):
+            return f'one of {list(self.choices)}' if self.choices else 'a string'
+        if isinstance(self.default, (list, tuple)):
+            return 'a list of numbers' if self.default and all(
+                isinstance(v, float) for v in self.default) else 'a list'
+        return type(self.default).__name__
 
     def coerce(self, value):
         """Return ``(value, error)``: the value in this parameter's type, or an error string."""
@@ -74,9 +101,15 @@ class Param:
             if not isinstance(value, str):
                 return None, f'{self.name} must be a string, got {value!r}'
         elif isinstance(self.default, (list, tuple)):
-            if not isinstance(value, (list, tuple)):
+            # The parameter service delivers arrays as array('d', ...), a file as a list.
+            if isinstance(value, (str, bytes)) or not isinstance(
+                    value, (SequenceABC, array.array)):
                 return None, f'{self.name} must be a list, got {value!r}'
             value = list(value)
+            if self.default and all(isinstance(v, float) for v in self.default):
+                if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
+                    return None, f'{self.name} must be a list of numbers, got {value!r}'
+                value = [float(v) for v in value]
         if self.low is not None and value < self.low:
             return None, f'{self.name}={value} is below its minimum {self.low}'
         if self.high is not None and value > self.high:
@@ -107,19 +140,27 @@ class ParameterSet:
         self._cross_check = cross_check
         self.values = {s.name: s.default for s in specs}
         node.add_on_set_parameters_callback(self._on_set)
+        overrides = getattr(node, '_parameter_overrides', {})
+        errors = []
         for spec in specs:
             try:
-                param = node.declare_parameter(spec.name, spec.default, spec.descriptor())
-            except InvalidParameterValueException as exc:
-                # A bad value in the parameter file: say so and run with the default.
-                node.get_logger().error(f'{exc}; using the default {spec.default!r}')
-                node.undeclare_parameter(spec.name) if node.has_parameter(spec.name) else None
-                param = node.declare_parameter(
-                    spec.name, spec.default, spec.descriptor(),
-                    ignore_override=True)
-            value, _ = spec.coerce(param.value)
-            self.values[spec.name] = spec.default if value is None else value
+                # The on-set callback validates (and coerces into self.values) as it declares.
+                node.declare_parameter(spec.name, spec.default, spec.descriptor())
+            except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
+                errors.append(self._describe_rejection(spec, overrides.get(spec.name), exc))
+        if errors:
+            for error in errors:
+                node.get_logger().error(error)
+            raise ParameterError('; '.join(errors))
         self._on_change = on_change
+
+    @staticmethod
+    def _describe_rejection(spec: Param, override, exc) -> str:
+        """One line naming the parameter, the rejected value and what it must be."""
+        value = override.value if override is not None else None
+        reason = spec.coerce(value)[1] if override is not None else None
+        return (f'invalid parameter {spec.name}={value!r}: {reason or exc} '
+                f'(allowed: {spec.allowed()}); the node cannot start')
 
     def __getitem__(self, name):
         return self.values[name]
