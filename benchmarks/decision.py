@@ -386,7 +386,7 @@ def shipped_settings():
     from mdp_planner.core.decider import DeciderSettings
     doc = yaml.safe_load(PARAMS_FILE.read_text())
     values = dict(doc.get('/**', {}).get('ros__parameters', {}))
-    values.update(doc['decision_node']['ros__parameters'])
+    values.update(doc['/**/decision_node']['ros__parameters'])
     return DeciderSettings.from_dict(values)
 
 

@@ -1,5 +1,8 @@
-# One parameter file for the whole stack (`node_name: ros__parameters:`).
+# One parameter file for the whole stack (`/**/node_name: ros__parameters:`).
 # A node ignores parameters it does not declare, so shared values live under /**.
+# Node keys start with /**/ so that they apply under any namespace (-r __ns:=/robot1, the
+# launch file's `namespace`): a bare `node_name:` key matches only the node at the root.
+# rclpy applies the matching keys in the order they first appear, the later one winning.
 /**:
   ros__parameters:
     robot_radius: 0.2        # [m] body (0.105 m) plus margin; every node inflates by this
@@ -14,14 +17,14 @@
     # Start pose [m, m, rad] (planner_node start, sim_node start_pose): by default the
     # embedded map's (package_paths.DEFAULT_START_POSE); set both for another map.
 
-map_node:
+/**/map_node:
   ros__parameters:
     yaml_filename: ""        # empty: the embedded default map (config/maps/tb3_sandbox.yaml)
     keepout_filename: ""
     n_samples_by_area: true  # roadmap milestones: 200 x sqrt(free m^2), 300..20000 (sandbox ~740)
     n_samples: 2000          # milestones when n_samples_by_area is false
 
-planner_node:
+/**/planner_node:
   ros__parameters:
     algorithm: dijkstra      # dijkstra, astar (Euclidean heuristic) or bfs (fewest edges)
     graph: roadmap           # roadmap (PRM from map_node) or grid (8-connected, no corner cutting)
@@ -38,7 +41,7 @@ planner_node:
     pso_c2: 1.49618
     seed: 0
 
-decision_node:
+/**/decision_node:
   ros__parameters:
     solver: value_iteration  # value_iteration, policy_iteration or q_learning (Q-table on RouteEnv)
     gamma: 1.0               # 1.0: minimise the expected time to the goal
@@ -67,7 +70,7 @@ decision_node:
     q_exploration_fraction: 0.5     # ... over this share of q_learning_steps
     seed: 0                  # Q-learning agent seed
 
-controller_node:
+/**/controller_node:
   ros__parameters:
     controller_type: pure_pursuit  # or td3 (learned; see README: pure pursuit is the stack default
                                    # because it had no collision in the end-to-end drives)
@@ -82,7 +85,7 @@ controller_node:
     odom_timeout: 0.5        # [s] stop when odometry goes silent
     scan_timeout: 1.0        # [s] the TD3 controller stops when scans go silent
 
-sim_node:
+/**/sim_node:
   ros__parameters:
     yaml_filename: ""        # empty: the world is map_node's "map" topic
     allow_unknown: false     # unknown cells are walls (warehouse shelves are unknown)

@@ -301,7 +301,7 @@ def test_parameter_file_section_loads(ros):
     from mdp_planner.nodes.decision_node import DecisionNode
     node = DecisionNode(cli_args=['--ros-args', '--params-file', str(PARAMS)])
     try:
-        section = yaml.safe_load(PARAMS.read_text())['decision_node']['ros__parameters']
+        section = yaml.safe_load(PARAMS.read_text())['/**/decision_node']['ros__parameters']
         for name, value in section.items():
             assert node.params[name] == pytest.approx(value), name
         assert node.params['robot_radius'] == 0.2     # from the shared /** section

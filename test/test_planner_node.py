@@ -445,7 +445,7 @@ def test_keepout_mask_topic(ros, executor):
 def test_parameter_file_section_loads(ros, executor):
     node = PlannerNode(cli_args=['--ros-args', '--params-file', str(PARAMS)])
     executor.add_node(node)
-    want = yaml.safe_load(PARAMS.read_text())['planner_node']['ros__parameters']
+    want = yaml.safe_load(PARAMS.read_text())['/**/planner_node']['ros__parameters']
     for name, value in want.items():
         assert node.params[name] == pytest.approx(value), name
     assert node.params['robot_radius'] == 0.2 and node.params['frame_id'] == 'map'

@@ -130,7 +130,8 @@ class SimNode(Node):
             else 'range_min must be below range_max')
         self.odom_pub = self.create_publisher(Odometry, 'odom', RELIABLE)
         self.scan_pub = self.create_publisher(LaserScan, 'scan', SENSOR)
-        self.clock_pub = self.create_publisher(Clock, 'clock', RELIABLE)
+        # Absolute: every use_sim_time node listens on /clock, whatever its namespace.
+        self.clock_pub = self.create_publisher(Clock, '/clock', RELIABLE)
         self.collisions_pub = self.create_publisher(UInt32, 'collisions', RELIABLE)
         self.create_subscription(Twist, 'cmd_vel', self.cmd_callback, RELIABLE)
         self.create_subscription(PoseArray, 'blockers', self.blockers_callback, RELIABLE)
