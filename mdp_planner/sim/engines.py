@@ -1,8 +1,10 @@
 """World's geometry engines: the robot's signed distance to everything and lidar ray casts.
 
 :class:`PlanarEngine` answers with exact numpy geometry on boxes; :class:`BulletEngine`
-is the pybullet reference. They agree ray by ray and to micrometres in the signed
-distance (``test_world.py`` compares them), except for a robot centre inside a wall:
+is the pybullet reference. Both also know walkers: upright cylinders (exact circles for
+planar, cylinder bodies moved each step for bullet). They agree ray by ray and to
+micrometres in the signed distance (``test_world.py`` compares them), except for a robot
+centre inside a wall:
 bullet reads the exact depth from the grid, planar the depth in its deepest box, and free
 where no box reaches (deep inside a solid region, which needs no boxes).
 """
@@ -15,6 +17,7 @@ from typing import Optional
 import numpy as np
 
 from mdp_planner.sim.robot import TWO_PI, LidarConfig, RobotConfig
+from mdp_planner.sim.walkers import WALKER_HEIGHT
 from mdp_planner.sim.walls import GridWalls, wall_mesh
 
 ROBOT_GROUP = 4  # pybullet collision group of the robot; static bodies are group 2
@@ -22,13 +25,15 @@ RAY_MASK = 3  # rays hit default (1) and static (2) groups, never the robot (4)
 
 
 class PlanarEngine:
-    """Exact 2-D queries on boxes with numpy: the robot's signed distance and ray casts."""
+    """Exact 2-D queries on boxes and circles with numpy: signed distance and ray casts."""
 
     def __init__(self, radius: float, range_max: float):
         self.radius = radius
         self.range_max = range_max
         self._static = np.zeros((0, 5))
         self._blockers = np.zeros((0, 5))
+        self._walkers = np.zeros((0, 2))
+        self._walker_radius = 0.0
         self._table_key = None
         self._rebuild()
 
@@ -46,6 +51,11 @@ class PlanarEngine:
         self._blockers = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
         self._rebuild()
 
+    def set_walkers(self, xy: np.ndarray, radius: float):
+        """Place the walkers: (N, 2) centres [m] of upright cylinders of ``radius`` [m]."""
+        self._walkers = np.array(xy, dtype=np.float64).reshape(-1, 2)
+        self._walker_radius = float(radius)
+
     def _rebuild(self):
         b = np.concatenate([self._static, self._blockers])
         self._cx, self._cy = b[:, 0].copy(), b[:, 1].copy()
@@ -60,15 +70,19 @@ class PlanarEngine:
         return self._c * dx + self._s * dy, -self._s * dx + self._c * dy
 
     def signed_distance(self, x: float, y: float) -> float:
-        """Distance [m] from the robot's surface to the nearest box; negative when inside."""
+        """Distance [m] from the robot's surface to the nearest box or walker; < 0 inside."""
+        best = math.inf
+        if len(self._walkers):
+            w = self._walkers
+            best = float(np.hypot(w[:, 0] - x, w[:, 1] - y).min()) - self._walker_radius
         if len(self._cx) == 0:
-            return math.inf
+            return best - self.radius
         lx, ly = self._local(x, y)
         qx = np.abs(lx) - self._hx
         qy = np.abs(ly) - self._hy
         out = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
         inside = np.minimum(np.maximum(qx, qy), 0.0)
-        return float((out + inside).min()) - self.radius
+        return min(float((out + inside).min()), best) - self.radius
 
     def cast(self, x: float, y: float, angle0: float, increment: float, n: int,
              full_circle: bool = True) -> np.ndarray:
@@ -78,18 +92,27 @@ class PlanarEngine:
 
         Each box within range is tested only against the rays inside the angle its
         corners subtend (a full circle of rays is indexed modulo ``n``), so the cost
-        grows with the (ray, box) pairs that can hit, not with rays times boxes.
+        grows with the (ray, box) pairs that can hit, not with rays times boxes. Walkers
+        are circles, tested the same way (:meth:`_cast_walkers`).
         """
         result = np.full(n, np.inf)
-        if len(self._cx) == 0 or n == 0:
-            return result
+        if n and len(self._cx):
+            self._cast_boxes(result, x, y, angle0, increment, full_circle)
+        if n and len(self._walkers):
+            self._cast_walkers(result, x, y, angle0, increment, full_circle)
+        result[result > self.range_max] = np.inf
+        return result
+
+    def _cast_boxes(self, result, x, y, angle0, increment, full_circle):
+        """Lower ``result`` (n,) to each ray's first hit [m] on a box."""
+        n = len(result)
         lx, ly = self._local(x, y)
         qx = np.abs(lx) - self._hx
         qy = np.abs(ly) - self._hy
         near = np.flatnonzero(np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
                               <= self.range_max)
         if len(near) == 0:
-            return result
+            return
         inside = (qx[near] <= 0.0) & (qy[near] <= 0.0)
         lx, ly, hx, hy = lx[near], ly[near], self._hx[near], self._hy[near]
         # Angles of the four corners seen from (x, y), relative to the centre's direction
@@ -114,7 +137,7 @@ class PlanarEngine:
         count = np.maximum(k1 - k0 + 1, 0)
         total = int(count.sum())
         if total == 0:
-            return result
+            return
         box = np.repeat(np.arange(len(near)), count)
         k = np.arange(total) + np.repeat(k0 - (np.cumsum(count) - count), count)
         if full_circle:
@@ -138,8 +161,42 @@ class PlanarEngine:
             tmax = np.fmin(np.fmax(t1x, t2x), np.fmax(t1y, t2y))
         tmin[(tmax < tmin) | (tmax < 0.0)] = np.inf
         np.minimum.at(result, k, np.maximum(tmin, 0.0))
-        result[result > self.range_max] = np.inf
-        return result
+
+    def _cast_walkers(self, result, x, y, angle0, increment, full_circle):
+        """Lower ``result`` (n,) to each ray's first hit [m] on a walker circle."""
+        n = len(result)
+        r = self._walker_radius
+        cx, cy = self._walkers[:, 0] - x, self._walkers[:, 1] - y
+        d = np.hypot(cx, cy)
+        if np.any(d <= r):
+            result[:] = 0.0  # inside a walker, as inside a box
+            return
+        near = np.flatnonzero(d - r <= self.range_max)
+        if len(near) == 0:
+            return
+        cx, cy, d = cx[near], cy[near], d[near]
+        if full_circle:
+            # Rays within the angle the circle subtends, indexed modulo n.
+            half = np.arcsin(r / d)
+            base = np.arctan2(cy, cx) - angle0
+            k0 = np.ceil((base - half) / increment - 1e-9).astype(np.int64)
+            k1 = np.minimum(np.floor((base + half) / increment + 1e-9).astype(np.int64),
+                            k0 + n - 1)
+        else:
+            k0, k1 = np.zeros(len(near), np.int64), np.full(len(near), n - 1)
+        count = np.maximum(k1 - k0 + 1, 0)
+        total = int(count.sum())
+        if total == 0:
+            return
+        who = np.repeat(np.arange(len(near)), count)
+        k = (np.arange(total) + np.repeat(k0 - (np.cumsum(count) - count), count)) % n
+        ct, st = self._table(increment, n)
+        c0, s0 = math.cos(angle0), math.sin(angle0)
+        ca, sa = (c0 * ct - s0 * st)[k], (s0 * ct + c0 * st)[k]
+        b = ca * cx[who] + sa * cy[who]  # distance along the ray to the centre's foot
+        disc = r * r - d[who] ** 2 + b * b
+        t = np.where((disc >= 0.0) & (b > 0.0), b - np.sqrt(np.maximum(disc, 0.0)), np.inf)
+        np.minimum.at(result, k, t)
 
     def _table(self, increment: float, n: int):
         key = (increment, n)
@@ -158,7 +215,8 @@ class BulletEngine:
     The walls of a grid (:class:`GridWalls`) are one static concave triangle mesh: one
     pybullet body per map however many cells it has, and rays hit the exact cell faces
     with no seams between neighbouring boxes to slip through. Other static boxes and the
-    blockers are one box body each (pybullet keeps only 16 children of a compound shape).
+    blockers are one box body each (pybullet keeps only 16 children of a compound shape);
+    each walker is a cylinder body, teleported to its position every step.
     The mesh is only walls, so two things come from the grid instead: a robot centre in a
     blocked cell reads the exact depth to the nearest wall (the mesh would read free deep
     inside, or the push-out through the far side near a face), and its scan is all zeros,
@@ -172,6 +230,11 @@ class BulletEngine:
 
     A whole-world contact pass costs time per body, so the signed distance asks
     ``getClosestPoints`` about the mesh and the boxes whose bounding box is within reach.
+
+    Walker cylinders: ``getClosestPoints`` reads the exact distance (to a micrometre), but
+    bullet's convex ray cast finds a cylinder's surface only to about 1 mm (its GJK
+    tolerance): a range within 1 mm of the exact one through the middle of a walker, up
+    to 2 cm off at grazing incidence, and a ray passing within 1 mm outside may hit.
     """
 
     QUERY = 0.05  # [m] getClosestPoints distance: anything farther reads as this
@@ -190,6 +253,8 @@ class BulletEngine:
         self._z = lidar.height
         self._walls = None
         self._blocker_boxes = np.zeros((0, 5))
+        self._walker_xy = np.zeros((0, 2))
+        self._walker_radius = 0.0
         self._start()
 
     def _start(self):
@@ -199,6 +264,7 @@ class BulletEngine:
         self._mesh = []
         self._static = ([], np.zeros((0, 4)))
         self._blockers = ([], np.zeros((0, 4)))
+        self._walkers = ([], np.zeros((0, 4)))
         shape = p.createCollisionShape(p.GEOM_CYLINDER, radius=self.radius,
                                        height=self._robot_height, physicsClientId=cid)
         self._zc = self._robot_height / 2.0 + 1e-3  # off the floor: no floor contact
@@ -264,11 +330,36 @@ class BulletEngine:
             self._mesh = self._meshes(self._walls.segments)
         self._static = self._bodies(boxes)
         self._blockers = self._bodies(self._blocker_boxes)
+        xy, self._walker_xy = self._walker_xy, np.zeros((0, 2))
+        self.set_walkers(xy, self._walker_radius)
 
     def set_blockers(self, boxes: np.ndarray):
         self._remove(self._blockers)
         self._blocker_boxes = np.asarray(boxes, np.float64).reshape(-1, 5)
         self._blockers = self._bodies(self._blocker_boxes)
+
+    def set_walkers(self, xy: np.ndarray, radius: float):
+        """Place the walkers: (N, 2) centres [m] of upright cylinders of ``radius`` [m].
+
+        The bodies are made when their number or radius changes, else only moved.
+        """
+        p, cid = self._p, self.client
+        xy = np.array(xy, dtype=np.float64).reshape(-1, 2)
+        ids = self._walkers[0]
+        if len(xy) != len(ids) or radius != self._walker_radius:
+            self._remove(self._walkers)
+            shape = p.createCollisionShape(p.GEOM_CYLINDER, radius=radius,
+                                           height=WALKER_HEIGHT, physicsClientId=cid)
+            ids = [p.createMultiBody(0.0, shape, basePosition=[wx, wy, WALKER_HEIGHT / 2.0],
+                                     physicsClientId=cid) for wx, wy in xy.tolist()]
+            self._walker_xy = xy
+            self._walker_radius = radius
+        for body, (wx, wy), old in zip(ids, xy.tolist(), self._walker_xy.tolist()):
+            if (wx, wy) != tuple(old):
+                p.resetBasePositionAndOrientation(body, [wx, wy, WALKER_HEIGHT / 2.0],
+                                                  [0.0, 0.0, 0.0, 1.0], physicsClientId=cid)
+        self._walker_xy = xy
+        self._walkers = (ids, np.concatenate([xy - radius, xy + radius], axis=1))
 
     def _solid(self, x: float, y: float) -> bool:
         return self._walls is not None and self._walls.solid(x, y)
@@ -276,7 +367,7 @@ class BulletEngine:
     def signed_distance(self, x: float, y: float) -> float:
         reach = self.radius + self.QUERY
         near = []
-        for ids, aabb in (self._static, self._blockers):
+        for ids, aabb in (self._static, self._blockers, self._walkers):
             hit = np.flatnonzero((aabb[:, 0] - reach <= x) & (x <= aabb[:, 2] + reach)
                                  & (aabb[:, 1] - reach <= y) & (y <= aabb[:, 3] + reach))
             near.extend(ids[i] for i in hit.tolist())
@@ -298,8 +389,10 @@ class BulletEngine:
 
     def cast(self, x: float, y: float, angle0: float, increment: float, n: int,
              full_circle: bool = True) -> np.ndarray:
-        if self._solid(x, y):
-            return np.zeros(n)
+        w = self._walker_xy
+        if self._solid(x, y) or (len(w) and np.hypot(w[:, 0] - x, w[:, 1] - y).min()
+                                 <= self._walker_radius):
+            return np.zeros(n)  # a ray from inside a body reads nothing: as planar, zeros
         angles = angle0 + increment * np.arange(n)
         z = self._z
         r = self.range_max

@@ -1,8 +1,9 @@
-"""The simulated world: a differential-drive robot with a 2-D lidar, walls and box blockers.
+"""The simulated world: a differential-drive robot with a 2-D lidar, walls, blockers, walkers.
 
 The static world is an occupancy grid's blocked cells (:mod:`mdp_planner.sim.walls`) and
-static boxes, ``wall_height`` tall on z = 0; the robot is a vertical cylinder. Queries go
-to a geometry engine (:mod:`mdp_planner.sim.engines`). Frames: map frame x, y [m], yaw
+static boxes, ``wall_height`` tall on z = 0; the robot is a vertical cylinder; walkers
+(:mod:`mdp_planner.sim.walkers`) are people pacing between two points. Queries go to a
+geometry engine (:mod:`mdp_planner.sim.engines`). Frames: map frame x, y [m], yaw
 [rad] counter-clockwise from +x; robot frame x forward, y left.
 """
 
@@ -16,6 +17,7 @@ import numpy as np
 from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.sim.engines import BulletEngine, PlanarEngine
 from mdp_planner.sim.robot import TWO_PI, LidarConfig, RobotConfig, accelerate, integrate
+from mdp_planner.sim.walkers import WALKER_RADIUS, Walkers
 from mdp_planner.sim.walls import GridWalls, grid_boxes
 
 CONTACT_TOLERANCE = 1e-6  # [m] signed distance counted as overlap (float noise of the queries)
@@ -24,7 +26,7 @@ BISECTION_STEPS = 10  # a blocked step is resolved to 1/1024 of its length
 
 
 class World:
-    """A robot in a static world plus dynamic box blockers, stepped at a fixed ``physics_dt``.
+    """A robot in a static world plus box blockers and walkers, stepped at ``physics_dt``.
 
     Parameters
     ----------
@@ -44,13 +46,17 @@ class World:
         sim_node and nav_env use) or ``'bullet'`` (the pybullet reference).
     wall_height : float
         Height of walls, boxes and blockers [m].
+    walkers : array-like, optional
+        People walking back and forth: (N, 5) or flat ``[x0, y0, x1, y1, speed]`` per
+        walker [m, m, m, m, m/s] (see :meth:`set_walkers`).
 
     """
 
     def __init__(self, grid: Optional[OccupancyGrid] = None, robot: RobotConfig = RobotConfig(),
                  lidar: LidarConfig = LidarConfig(), physics_dt: float = 0.01,
                  allow_unknown: bool = False, seed: int = 0, engine: str = 'bullet',
-                 wall_height: float = 0.5, boxes: Optional[np.ndarray] = None):
+                 wall_height: float = 0.5, boxes: Optional[np.ndarray] = None,
+                 walkers=None):
         if not (math.isfinite(physics_dt) and physics_dt > 0.0):
             raise ValueError(f'physics_dt must be > 0 s, got {physics_dt}')
         if engine not in ('bullet', 'planar'):
@@ -69,9 +75,12 @@ class World:
         self._blockers = {}
         self._next_blocker = 0
         self._rng = np.random.default_rng(seed)
+        self._walkers = None  # None without walkers: their per-step work is skipped
         self.static_boxes = np.zeros((0, 5))
         self.set_map(grid, boxes)
         self.reset((0.0, 0.0, 0.0))
+        if walkers is not None:
+            self.set_walkers(walkers)
 
     # ------------------------------------------------------------------ setup
     def set_map(self, grid: Optional[OccupancyGrid] = None,
@@ -116,6 +125,8 @@ class World:
         self.v_cmd = self.omega_cmd = 0.0
         self.time = 0.0
         self.steps = 0
+        if self._walkers is not None:
+            self.set_walkers(self._walkers.specs)  # back at their first points
         self.collisions = 0
         self.blocked = False  # the last physics step was cut short by a contact
         self.touching = False  # in contact since the last blocked step (not yet moved away)
@@ -177,6 +188,47 @@ class World:
         """Current blockers: id -> (cx, cy, sx, sy, yaw)."""
         return dict(self._blockers)
 
+    # ------------------------------------------------------------------ walkers
+    def set_walkers(self, walkers, travelled=None):
+        """Replace the walkers: (N, 5) or flat ``[x0, y0, x1, y1, speed]`` [m, m/s] each.
+
+        Each walker is an upright cylinder of radius ``WALKER_RADIUS`` walking from (x0, y0)
+        to (x1, y1) and back at ``speed``, starting at its first point, or ``travelled``
+        (N,) metres along that back-and-forth path. It walks through walls and blockers,
+        and holds still while the robot is in its way (:class:`Walkers`). ValueError for
+        a bad list (nothing changes); an empty list removes them all.
+        """
+        walkers = Walkers(walkers, WALKER_RADIUS, travelled)
+        self._walkers = walkers if len(walkers) else None
+        self._engine.set_walkers(walkers.xy, walkers.radius)
+        self._clearance = None
+
+    @property
+    def walkers(self) -> np.ndarray:
+        """Each walker as (N, 5) ``[x0, y0, x1, y1, speed]`` [m, m/s]."""
+        return np.zeros((0, 5)) if self._walkers is None else self._walkers.specs.copy()
+
+    @property
+    def walker_poses(self) -> np.ndarray:
+        """Current walker poses (N, 3): x, y [m] and heading of the walk [rad], map frame."""
+        return np.zeros((0, 3)) if self._walkers is None else self._walkers.poses
+
+    @property
+    def walker_travelled(self) -> np.ndarray:
+        """Distance (N,) [m] each walker has walked along its back-and-forth path (wrapped)."""
+        return np.zeros(0) if self._walkers is None else self._walkers.travelled.copy()
+
+    @property
+    def walkers_waiting(self) -> np.ndarray:
+        """(N,) bool: the walker held still in the last step, the robot in its way."""
+        return np.zeros(0, bool) if self._walkers is None else self._walkers.waiting.copy()
+
+    def _step_walkers(self, dt: float):
+        walkers = self._walkers
+        if walkers.step(dt, self.x, self.y, self.robot.radius) > 0.0:
+            self._engine.set_walkers(walkers.xy, walkers.radius)
+            self._clearance = None
+
     # ------------------------------------------------------------------ motion
     @property
     def pose(self):
@@ -217,7 +269,9 @@ class World:
         Each contact counts once in ``collisions``: not again until the robot has moved
         ``CONTACT_RELEASE`` away (stopping, turning or pushing on do not start a new one).
         A robot already overlapping (a blocker dropped on it) may move only in ways that
-        do not deepen the overlap. Returns True when any of the steps hit something.
+        do not deepen the overlap. Walkers take their step first, from where the robot
+        is; they never step into it, so every contact is the robot's. Returns True when
+        any of the steps hit something.
         """
         n = 1 if duration is None else max(1, int(round(duration / self.physics_dt)))
         hit = False
@@ -227,6 +281,8 @@ class World:
 
     def _physics_step(self) -> bool:
         dt = self.physics_dt
+        if self._walkers is not None:
+            self._step_walkers(dt)
         v0, w0 = self.v, self.omega
         v1, w1 = accelerate(v0, w0, self.v_cmd, self.omega_cmd, self.robot, dt)
         vm, wm = 0.5 * (v0 + v1), 0.5 * (w0 + w1)
@@ -240,14 +296,18 @@ class World:
             return False
         x, y, yaw = integrate(self.x, self.y, self.yaw, vm, wm, dt)
         travel = abs(vm) * dt  # arc length: the centre moves at most this far
-        if self._bound - travel > CONTACT_TOLERANCE:
+        # _bound holds for the static world and blockers; walkers move, so their exact
+        # distance is taken at the end pose each step.
+        bound = self._bound if self._walkers is None else min(
+            self._bound, self._walkers.clearance(x, y, self.robot.radius))
+        if bound - travel > CONTACT_TOLERANCE:
             # Conservative advancement: too far from everything to touch it in this step.
             self.x, self.y, self.yaw = x, y, yaw
             self.v, self.omega = v1, w1
             self._bound -= travel
             self._clearance = None
             self.blocked = False
-            self.touching &= self._bound <= CONTACT_RELEASE
+            self.touching &= bound - travel <= CONTACT_RELEASE
             return False
         after = self._engine.signed_distance(x, y)
         before = self.clearance() if after < -CONTACT_TOLERANCE else after
