@@ -266,3 +266,61 @@ def test_robot_section_and_start_default_are_shared(ros, executor):
     # A renamed quantity changes the simulated robot at run time.
     assert sim.set_parameters([Parameter('max_linear_speed', value=0.3)])[0].successful
     assert spin_until(executor, lambda: sim.world.robot.max_linear == 0.3)
+
+
+def test_walkers_parameter_topic_and_poses(ros, executor, capfd):
+    from geometry_msgs.msg import PoseArray
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+    from mdp_planner.nodes.conversions import pose_xy_yaw
+    from mdp_planner.nodes.qos import RELIABLE
+    # A walker pacing across the robot's line 1 m ahead, between y = -0.9 and -0.1.
+    crossing = [START[0] + 1.0, -0.9, START[0] + 1.0, -0.1, 0.4]
+    sim = make_sim(executor, walkers=crossing)
+    probe = Probe(ros, executor)
+    walker_msgs = []
+    probe.node.create_subscription(PoseArray, 'walker_poses', walker_msgs.append, RELIABLE)
+    walker_pub = probe.node.create_publisher(Float64MultiArray, 'walkers', RELIABLE)
+    assert wait_for_subscribers(executor, walker_pub)
+    # walker_poses (map frame, with each scan) follow the pacing on sim time exactly.
+    assert spin_until(executor, lambda: len(walker_msgs) >= 15)
+    for msg in walker_msgs:
+        assert msg.header.frame_id == 'map' and len(msg.poses) == 1
+        t = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+        u = (0.4 * t) % 1.6
+        x, y, yaw = pose_xy_yaw(msg.poses[0])
+        assert (x, y) == pytest.approx((crossing[0], -0.9 + (u if u <= 0.8 else 1.6 - u)),
+                                       abs=1e-6)
+        assert yaw == pytest.approx(math.pi / 2 if u < 0.8 else -math.pi / 2)
+    # The lidar sees it: straight ahead reads 1 m - 0.25 m as it crosses the line.
+    assert spin_until(executor, lambda: abs(probe.scans[-1].ranges[0] - 0.75) < 0.01)
+
+    # Invalid lists are rejected with a reason; nothing changes.
+    for bad in ([0.0, 0.0, 1.0, 1.0], crossing[:4] + [0.0], crossing[:4] + [2.5],
+                crossing[:4] + [float('nan')]):
+        result = sim.set_parameters([Parameter('walkers', value=bad)])[0]
+        assert not result.successful and 'walkers' in result.reason
+    assert sim.world.walkers.ravel().tolist() == crossing
+
+    # The topic: one walker standing 0.8 m ahead of the robot replaces the crossing one;
+    # a malformed message is ignored with an error.
+    bad = Float64MultiArray(data=[1.0, 2.0, 3.0])
+    walker_pub.publish(bad)
+    standing = [START[0] + 0.8, START[1], START[0] + 0.8, START[1], 1.0]
+    msg = Float64MultiArray(data=standing)
+    msg.layout.dim = [MultiArrayDimension(label='walkers', size=1, stride=5),
+                      MultiArrayDimension(label='fields', size=5, stride=5)]
+    walker_pub.publish(msg)
+    assert spin_until(executor, lambda: abs(probe.scans[-1].ranges[0] - 0.55) < 1e-3)
+    assert 'ignoring walkers' in capfd.readouterr().err
+    # Driving into it is one contact, stopped at its surface.
+    assert probe.drive(0.22, 0.0, lambda: probe.collisions and probe.collisions[-1].data >= 1)
+    spin_until(executor, lambda: False, timeout=0.5)
+    assert probe.collisions[-1].data == 1
+    assert probe.x() == pytest.approx(standing[0] - 0.25 - sim.world.robot.radius, abs=2e-3)
+
+    # An empty parameter list removes the walkers: one empty walker_poses says so.
+    assert sim.set_parameters([Parameter('walkers', value=[])])[0].successful
+    assert spin_until(executor, lambda: not walker_msgs[-1].poses)
+    assert spin_until(executor, lambda: probe.scans[-1].ranges[0] > 1.0)

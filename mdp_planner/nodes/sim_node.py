@@ -1,10 +1,14 @@
 """sim_node: the simulated robot (World) standing in for a TurtleBot3, on its own sim clock.
 
 Takes ``cmd_vel`` (clamped to the limits, non-finite ignored, stopped after
-``cmd_timeout`` s of silence), ``blockers`` (PoseArray: square boxes) and, when
-``yaml_filename`` is empty, the latched ``map``. Publishes ``odom`` (ground truth in
-``frame_id``), ``scan`` (+inf = no return, REP 117), ``clock`` and ``collisions``; the
-``reset`` service puts the robot back at ``start_pose``. The physics thread steps at
+``cmd_timeout`` s of silence), ``blockers`` (PoseArray: square boxes), ``walkers``
+(Float64MultiArray: people walking back and forth, ``data`` laid out as the parameter of
+that name, [x0, y0, x1, y1, speed] per walker in ``frame_id``; ``layout`` empty or
+[walkers, 5]; replaces all walkers) and, when ``yaml_filename`` is empty, the latched
+``map``. Publishes ``odom`` (ground truth in ``frame_id``), ``scan`` (+inf = no return,
+REP 117), ``clock``, ``collisions`` and, with each scan, ``walker_poses`` (PoseArray in
+``frame_id``: position and walking direction); the ``reset`` service puts the robot back
+at ``start_pose`` and the walkers at their first points. The physics thread steps at
 ``physics_rate``, paced by ``real_time_factor``; every stamp is sim time.
 """
 
@@ -15,14 +19,15 @@ import math
 import threading
 import time
 
-from geometry_msgs.msg import PoseArray, Twist
+import numpy as np
+from geometry_msgs.msg import Pose, PoseArray, Twist
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from rclpy.time import Time
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import LaserScan
-from std_msgs.msg import UInt32
+from std_msgs.msg import Float64MultiArray, UInt32
 from std_srvs.srv import Empty
 
 from mdp_planner.core.occupancy import MapLoadError, OccupancyGrid
@@ -31,6 +36,7 @@ from mdp_planner.nodes.conversions import msg_to_grid, pose_xy_yaw, yaw_to_quate
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
 from mdp_planner.nodes.spin import spin_node
+from mdp_planner.sim.walkers import MAX_WALKER_SPEED, check_walkers
 from mdp_planner.sim.world import TWO_PI, LidarConfig, RobotConfig, World
 
 #: parameters whose change rebuilds the world (robot pose kept)
@@ -66,6 +72,8 @@ class SimNode(Node):
         self._reset_pending = False
         self._blocker_poses = []
         self._blockers_dirty = False
+        self._walker_specs = []  # flat [x0, y0, x1, y1, speed, ...]: parameter or topic
+        self._walkers_dirty = False
         self._cmd = (0.0, 0.0)
         self._cmd_ns = None  # sim time of the last good command
         # Wakes a step held for a fresh command (max_command_age): a command, a reset, a
@@ -122,6 +130,11 @@ class SimNode(Node):
             Param('scan_noise_std', 0.0, 'Gaussian range noise [m] (seeded)', low=0.0, high=1.0),
             Param('blocker_size', 0.3, 'Side of the square blocker boxes [m]',
                   low=0.01, high=100.0),
+            Param('walkers', [], 'People walking back and forth: a flat list of [x0, y0, '
+                  'x1, y1, speed] per walker (end points [m] in frame_id, speed in (0, '
+                  f'{MAX_WALKER_SPEED:g}] m/s); each is an upright cylinder of radius 0.25 m '
+                  'that starts at its first point and waits while the robot is in its way',
+                  check=check_walkers),
             Param('seed', 0, 'Seed of the lidar noise', low=0, high=2**31 - 1),
             Param('engine', 'planar', 'Geometry engine: exact numpy (planar) or pybullet',
                   choices=('planar', 'bullet')),
@@ -133,8 +146,11 @@ class SimNode(Node):
         # Absolute: every use_sim_time node listens on /clock, whatever its namespace.
         self.clock_pub = self.create_publisher(Clock, '/clock', RELIABLE)
         self.collisions_pub = self.create_publisher(UInt32, 'collisions', RELIABLE)
+        self.walker_pub = self.create_publisher(PoseArray, 'walker_poses', RELIABLE)
         self.create_subscription(Twist, 'cmd_vel', self.cmd_callback, RELIABLE)
         self.create_subscription(PoseArray, 'blockers', self.blockers_callback, RELIABLE)
+        self.create_subscription(Float64MultiArray, 'walkers', self.walkers_callback, RELIABLE)
+        self._walker_specs = list(self.params['walkers'])
         self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
         self.create_service(Empty, 'reset', self.reset_callback)
         self._pending_grid = None
@@ -183,6 +199,14 @@ class SimNode(Node):
         if 'blocker_size' in names:
             with self._lock:
                 self._blockers_dirty = True
+        if 'walkers' in names:
+            self._set_walkers(self.params['walkers'])
+
+    def _set_walkers(self, flat):
+        with self._lock:
+            self._walker_specs = [float(v) for v in flat]
+            self._walkers_dirty = True
+        self.get_logger().info(f'{len(flat) // 5} walkers')
 
     # ------------------------------------------------------------------ inputs
     def cmd_callback(self, msg: Twist):
@@ -214,6 +238,17 @@ class SimNode(Node):
             self._blockers_dirty = True
         self.get_logger().info(f'{len(poses)} blockers')
 
+    def walkers_callback(self, msg: Float64MultiArray):
+        data = list(msg.data)
+        dims = [d.size for d in msg.layout.dim]
+        error = check_walkers(data)
+        if not error and dims and dims != [len(data) // 5, 5]:
+            error = f'layout must be [walkers, 5], got {dims}'
+        if error:
+            self.get_logger().error(f'ignoring walkers: {error}', throttle_duration_sec=1.0)
+            return
+        self._set_walkers(data)
+
     def map_callback(self, msg: OccupancyGridMsg):
         if self.params['yaml_filename'].strip():
             return  # a map file was given: it wins over the topic
@@ -243,6 +278,10 @@ class SimNode(Node):
         world = World(grid, robot, lidar, physics_dt=1.0 / p['physics_rate'],
                       allow_unknown=p['allow_unknown'], seed=p['seed'], engine=p['engine'])
         world.reset(old.pose if old is not None else p['start_pose'])
+        specs = self._walker_specs
+        # A rebuild for a changed parameter keeps the walkers where they were.
+        keep = old is not None and np.array_equal(old.walkers.ravel(), specs)
+        world.set_walkers(specs, old.walker_travelled if keep else None)
         return world
 
     def _prepare(self):
@@ -282,6 +321,9 @@ class SimNode(Node):
                 size = self.params['blocker_size']
                 world.set_blockers(self._blocker_poses, size=(size, size))
                 self._blockers_dirty = False
+            if self._walkers_dirty:
+                world.set_walkers(self._walker_specs)
+                self._walkers_dirty = False
             if self._reset_pending:
                 self._reset_pending = False
                 self._collision_base += world.collisions
@@ -295,6 +337,7 @@ class SimNode(Node):
         anchor = None  # (wall s, sim ns) the pacing is measured from
         pace = None
         last_count = -1
+        walkers_shown = False  # the last walker_poses had walkers (one empty one follows)
         last_yield = time.monotonic()
         while not self._stop.is_set():
             try:
@@ -321,6 +364,8 @@ class SimNode(Node):
                 due = {k: now >= t for k, t in next_pub.items()}
                 pose, vel = world.pose, world.velocity
                 ranges = world.scan() if due['scan'] else None
+                walkers = (world.walker_poses if due['scan'] and (
+                    walkers_shown or len(world.walkers)) else None)
                 count = self._collision_base + world.collisions
                 lidar = world.lidar
             for key, rate in (('odom', p['odom_rate']), ('scan', p['scan_rate']),
@@ -333,6 +378,9 @@ class SimNode(Node):
                 self.odom_pub.publish(self._odom(now, pose, vel))
             if ranges is not None:
                 self.scan_pub.publish(self._scan(now, ranges, lidar))
+            if walkers is not None:
+                self.walker_pub.publish(self._walker_poses(now, walkers))
+                walkers_shown = len(walkers) > 0
             if due['collisions'] or count != last_count:
                 self.collisions_pub.publish(UInt32(data=count))
                 last_count = count
@@ -401,6 +449,17 @@ class SimNode(Node):
         msg.range_min = float(lidar.range_min)
         msg.range_max = float(lidar.range_max)
         msg.ranges = array.array('f', ranges.tobytes())
+        return msg
+
+    def _walker_poses(self, ns: int, poses) -> PoseArray:
+        msg = PoseArray()
+        msg.header.stamp = _stamp(ns)
+        msg.header.frame_id = self.params['frame_id']
+        for x, y, yaw in poses.tolist():
+            pose = Pose()
+            pose.position.x, pose.position.y = x, y
+            pose.orientation = yaw_to_quaternion(yaw)
+            msg.poses.append(pose)
         return msg
 
     # ------------------------------------------------------------------ queries
