@@ -216,3 +216,38 @@ def test_world_keeps_a_walkers_progress():
     copy.set_walkers(world.walkers, travelled=world.walker_travelled)
     assert copy.walker_poses == pytest.approx(world.walker_poses)
     assert copy.walker_poses[0] == pytest.approx([1.0, 1.0, math.pi])
+
+
+def test_stack_option_record_and_render(tmp_path):
+    # `stack --walker X0 Y0 X1 Y1 SPEED` (repeatable) reaches sim_node's parameter and the
+    # record; the record keeps each walker's sampled poses; render draws them.
+    from conftest import DEFAULT_MAP
+    from mdp_planner.bringup import node_overrides, parse_args
+    from mdp_planner.tools.record import RunRecord
+    from mdp_planner.tools.render import WALKER_COLOUR, render
+
+    args = parse_args(['--walker', '0', '-1.6', '0', '1.6', '0.3',
+                       '--walker', '-1', '1', '1', '1', '1.5'])
+    sim = node_overrides(args, str(DEFAULT_MAP))['sim_node']
+    assert sim['walkers'] == [0.0, -1.6, 0.0, 1.6, 0.3, -1.0, 1.0, 1.0, 1.0, 1.5]
+    assert 'walkers' not in node_overrides(parse_args([]), str(DEFAULT_MAP))['sim_node']
+    for bad in (['0', '0', '1', '1', '0'], ['0', '0', '1', '1', '3'], ['0', '0', '1', 'nan', '1']):
+        with pytest.raises(SystemExit):
+            parse_args(['--walker', *bad])
+
+    record = RunRecord(map=str(DEFAULT_MAP), start=[-2.0, -0.5, 0.0], goal=[1.9, 0.5, 0.0])
+    record.set_walkers(args.walker)
+    for k in range(30):
+        t = 0.05 * k  # poses come with each scan; kept every 0.1 s
+        record.add_walker_poses(t, [[0.0, -1.6 + 0.3 * t, 1.57], [-1.0 + 1.5 * t, 1.0, 0.0]])
+    assert [w['segment'] for w in record.walkers] == [[0, -1.6, 0, 1.6], [-1, 1, 1, 1]]
+    assert [w['speed'] for w in record.walkers] == [0.3, 1.5]
+    traj = np.array(record.walkers[1]['trajectory'])
+    assert len(traj) == 15 and traj[-1] == pytest.approx([1.4, 1.1, 1.0])
+    record.save(str(tmp_path / 'run.json'))
+    loaded = RunRecord.load(str(tmp_path / 'run.json'))
+    assert loaded.walkers == record.walkers and loaded.walker_radius == WALKER_RADIUS
+    render(loaded, str(tmp_path / 'run.png'))
+    assert (tmp_path / 'run.png').stat().st_size > 10_000
+    import matplotlib.colors
+    assert matplotlib.colors.to_hex(WALKER_COLOUR) == WALKER_COLOUR

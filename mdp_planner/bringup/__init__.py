@@ -54,6 +54,10 @@ def parse_args(argv=None):
                    help='side of the blocker boxes [m]')
     p.add_argument('--demo-blocker', action='store_true',
                    help='drop a blocker on the first plan so the decision layer reroutes')
+    p.add_argument('--walker', nargs=5, type=float, action='append', default=[],
+                   metavar=('X0', 'Y0', 'X1', 'Y1', 'SPEED'),
+                   help='a person walking back and forth between (X0, Y0) and (X1, Y1) [m] at '
+                   'SPEED [m/s] from the start (repeatable)')
     p.add_argument('--demo', action='store_true',
                    help='the README demo: embedded map, default start and goal, a blocker on '
                    'the planned route')
@@ -79,6 +83,10 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     if args.demo:
         args.demo_blocker = True
+    from mdp_planner.sim.walkers import check_walkers
+    for walker in args.walker:
+        if check_walkers(walker):
+            p.error(f'--walker {" ".join(f"{v:g}" for v in walker)}: {check_walkers(walker)}')
     if args.bag and Path(args.bag).exists():
         p.error(f'--bag {args.bag} exists already; a bag goes into a new folder')
     return args
@@ -97,6 +105,8 @@ def node_overrides(args, map_path: str) -> dict:
                              'blocker_size': float(args.blocker_size)}
     overrides['map_node']['yaml_filename'] = map_path
     overrides['sim_node']['yaml_filename'] = map_path
+    if args.walker:
+        overrides['sim_node']['walkers'] = [float(v) for w in args.walker for v in w]
     for item in args.param:
         node, _, rest = item.partition(':')
         name, _, value = rest.partition(':=')
@@ -187,6 +197,7 @@ def run(args) -> RunRecord:
     map_path = str(Path(args.map).resolve()) if args.map else str(package_paths.default_map())
     record = RunRecord(map=map_path, start=list(args.start), goal=list(args.goal),
                        blocker_size=args.blocker_size)
+    record.set_walkers(args.walker)
     overrides = node_overrides(args, map_path)
     args.log_path = Path(args.log_dir or default_log_dir(args.record)) / 'stack.log'
     console = Console(show_progress=not args.quiet)

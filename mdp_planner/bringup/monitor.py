@@ -3,7 +3,8 @@
 It is the tester/user side of the stack: it waits until the map, the roadmap and the
 robot's odometry are there, publishes ``goal_pose``, optionally places blockers on the
 first plan (``blockers``, geometry_msgs/PoseArray, read by sim_node), and records every
-plan, route and pose (sim time) into a :class:`~mdp_planner.tools.record.RunRecord`.
+plan, route and pose (sim time), and the walkers' poses (``walker_poses``), into a
+:class:`~mdp_planner.tools.record.RunRecord`.
 """
 
 from __future__ import annotations
@@ -61,6 +62,7 @@ class StackMonitor(Node):
         self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
         self.create_subscription(Path, 'route', self.route_callback, RELIABLE)
         self.create_subscription(UInt32, 'collisions', self.collisions_callback, RELIABLE)
+        self.create_subscription(PoseArray, 'walker_poses', self.walkers_callback, RELIABLE)
         self.create_timer(0.2, self.timer_callback)
 
     def now_s(self) -> float:
@@ -116,6 +118,11 @@ class StackMonitor(Node):
     def collisions_callback(self, msg):
         with self.lock:
             self.record.collisions = int(msg.data)
+
+    def walkers_callback(self, msg):
+        t = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec  # sim time of the poses
+        with self.lock:
+            self.record.add_walker_poses(t, [pose_xy_yaw(p) for p in msg.poses])
 
     # ------------------------------------------------------------------ actions
     def _demo_blocker_pose(self, points):

@@ -24,6 +24,9 @@ class RunRecord:
     plans: List[dict] = field(default_factory=list)               # {t, points: [[x, y]]}
     routes: List[dict] = field(default_factory=list)              # {t, points: [[x, y]]}
     blockers: List[dict] = field(default_factory=list)            # {t, poses: [[x, y]], size}
+    # {segment: [x0, y0, x1, y1], speed [m/s], trajectory: [[t, x, y]]}
+    walkers: List[dict] = field(default_factory=list)
+    walker_radius: float = 0.25                                   # [m]
     collisions: int = 0
     success: bool = False
     goal_tolerance: float = 0.3
@@ -40,6 +43,27 @@ class RunRecord:
         if self.trajectory and t - self.trajectory[-1][0] < min_period:
             return False
         self.trajectory.append([float(t), float(x), float(y), float(yaw), float(v)])
+        return True
+
+    def set_walkers(self, walkers) -> None:
+        """List the walkers, ``[x0, y0, x1, y1, speed]`` each [m, m/s], with no trajectory."""
+        self.walkers = [{'segment': [float(v) for v in w[:4]], 'speed': float(w[4]),
+                         'trajectory': []} for w in walkers]
+
+    def add_walker_poses(self, t, poses, min_period=0.1) -> bool:
+        """Append ``[t, x, y]`` to each listed walker's trajectory from ``poses`` [[x, y, ...]].
+
+        Skipped when the last sample is less than ``min_period`` [s] old; poses beyond the
+        listed walkers are ignored.
+        """
+        if not self.walkers:
+            return False
+        first = self.walkers[0]['trajectory']
+        if first and t - first[-1][0] < min_period - 1e-6:  # stamps: 10 Hz on a float clock
+            return False
+        for walker, pose in zip(self.walkers, poses):
+            walker['trajectory'].append([float(t), round(float(pose[0]), 4),
+                                         round(float(pose[1]), 4)])
         return True
 
     def add_path(self, kind: str, t: float, points) -> bool:

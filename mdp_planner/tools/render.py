@@ -2,8 +2,8 @@
 
 The map cropped to its free area, the roadmap (light), the first plan, every route the
 decision layer chose (colours apart from the speed colour map), the driven trajectory
-coloured by speed, the blockers, start and goal, and a legend below the map, where it
-covers nothing.
+coloured by speed, the blockers, the walkers, start and goal, and a legend below the map,
+where it covers nothing.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ PLAN_COLOUR = '#1f77b4'
 #: Routes: warm and pink hues, none of them on the speed colour map's blue-green-yellow.
 ROUTE_COLOURS = ['#ff7f0e', '#d62728', '#e377c2', '#9467bd', '#8c564b']
 BLOCKER_COLOUR = '#555555'
+WALKER_COLOUR = '#c51b7d'  # magenta: apart from the routes' and the speed map's hues
 MARGIN = 0.5  # [m] around the map's free area
 
 
@@ -95,7 +96,7 @@ def render(record: RunRecord, out_path: str, grid: OccupancyGrid = None) -> dict
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
-    from matplotlib.patches import Rectangle
+    from matplotlib.patches import Circle, Rectangle
 
     if grid is None:
         grid = OccupancyGrid.from_yaml(record.map)
@@ -139,6 +140,17 @@ def render(record: RunRecord, out_path: str, grid: OccupancyGrid = None) -> dict
             ax.add_patch(Rectangle((bx - blocker_size / 2, by - blocker_size / 2),
                                    blocker_size, blocker_size, color=BLOCKER_COLOUR, alpha=0.85,
                                    label='blocker' if i == 0 else None))
+    for i, walker in enumerate(record.walkers):
+        # The segment it paces, where it walked (sim time), and its last pose.
+        x0, y0, x1, y1 = walker['segment']
+        ax.plot([x0, x1], [y0, y1], ':', color=WALKER_COLOUR, lw=1.2,
+                label='walker segment' if i == 0 else None)
+        traj = np.asarray(walker['trajectory']).reshape(-1, 3)
+        if len(traj):
+            ax.plot(traj[:, 1], traj[:, 2], '-', color=WALKER_COLOUR, lw=3.0, alpha=0.35,
+                    label='walker trajectory' if i == 0 else None)
+            ax.add_patch(Circle(traj[-1, 1:], record.walker_radius, color=WALKER_COLOUR,
+                                alpha=0.6, label='walker (last pose)' if i == 0 else None))
     ax.plot(*record.start[:2], 'o', color='#2ca02c', ms=11, mec='k', label='start')
     ax.plot(*record.goal[:2], '*', color='#ffbf00', ms=18, mec='k', label='goal')
 
