@@ -2,9 +2,12 @@
 
 All five nodes (map, planner, decision, controller, sim) start from one parameter file,
 either in this process (one executor thread per node) or each in its own process
-(``--processes``, talking over DDS exactly as on separate machines). Everything runs on
-sim time from sim_node's ``clock``, so a drive of minutes takes seconds. Exit status 0
-only when the robot reached the goal.
+(``--processes``, talking over DDS exactly as on separate machines), optionally in a
+namespace (``--namespace``). Everything runs on sim time from sim_node's ``/clock``, so a
+drive of minutes takes seconds. The bringup's own settings (``--map``, ``--start``, each
+``-p``) win over the parameter file in both modes. Exit status 0 only when the robot
+reached the goal; a map that cannot be loaded stops it before anything starts, a goal the
+planner rejects ends the run at once with the planner's reason.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -48,6 +52,9 @@ def parse_args(argv=None):
     p.add_argument('--record', default='', help='write the run record (JSON) here')
     p.add_argument('--png', default='', help='render the run to this PNG')
     p.add_argument('--processes', action='store_true', help='one process per node')
+    p.add_argument('--namespace', default='', metavar='NS',
+                   help='run every node (and the monitor) in this namespace, e.g. /robot1; '
+                   'sim time stays on the global /clock')
     p.add_argument('--blocker', nargs=2, type=float, action='append', default=[],
                    metavar=('X', 'Y'), help='place a blocker box here when the goal is sent')
     p.add_argument('--blocker-size', type=float, default=0.5,
@@ -83,13 +90,44 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     if args.demo:
         args.demo_blocker = True
+    if args.bag and Path(args.bag).exists():
+        p.error(f'--bag {args.bag} exists already; a bag goes into a new folder')
+    # Everything that can be checked here is, before a node starts: never a demo-map run
+    # in place of the map asked for.
+    if not Path(args.params_file).is_file():
+        p.error(f'--params-file {args.params_file}: no such file')
     from mdp_planner.sim.walkers import check_walkers
     for walker in args.walker:
         if check_walkers(walker):
             p.error(f'--walker {" ".join(f"{v:g}" for v in walker)}: {check_walkers(walker)}')
-    if args.bag and Path(args.bag).exists():
-        p.error(f'--bag {args.bag} exists already; a bag goes into a new folder')
+    try:
+        args.namespace = normalize_namespace(args.namespace)
+    except ValueError as exc:
+        p.error(f'--namespace {args.namespace!r}: {exc}')
+    if args.map:
+        from mdp_planner.core.occupancy import MapLoadError, OccupancyGrid
+        try:
+            OccupancyGrid.from_yaml(args.map)
+        except (MapLoadError, OSError) as exc:
+            p.error(f'--map {args.map}: {exc}')
     return args
+
+
+def normalize_namespace(text: str) -> str:
+    """``robot1`` or ``/robot1/`` -> ``/robot1``; '' stays '' (the root namespace).
+
+    Raises ValueError with rcl's reason for a name ROS would refuse.
+    """
+    from rclpy.exceptions import InvalidNamespaceException
+    from rclpy.validate_namespace import validate_namespace
+    body = text.strip().strip('/')
+    if not body:
+        return ''
+    try:
+        validate_namespace('/' + body)
+    except InvalidNamespaceException as exc:
+        raise ValueError(str(exc).splitlines()[0]) from None
+    return '/' + body
 
 
 def parse_value(text: str):
@@ -107,6 +145,8 @@ def node_overrides(args, map_path: str) -> dict:
     overrides['sim_node']['yaml_filename'] = map_path
     if args.walker:
         overrides['sim_node']['walkers'] = [float(v) for w in args.walker for v in w]
+    # The planner's start before odometry arrives: where the robot is put.
+    overrides['planner_node']['start'] = [float(v) for v in args.start]
     for item in args.param:
         node, _, rest = item.partition(':')
         name, _, value = rest.partition(':=')
@@ -116,32 +156,56 @@ def node_overrides(args, map_path: str) -> dict:
     return overrides
 
 
-def ros_param_args(values: dict) -> list:
-    """``-p name:=value`` arguments for a node process."""
-    out = []
-    for name, value in values.items():
-        if isinstance(value, bool):
-            text = 'true' if value else 'false'
-        elif isinstance(value, list):
-            text = '[' + ', '.join(repr(float(v)) for v in value) + ']'
-        else:
-            text = str(value)
-        out += ['-p', f'{name}:={text}']
-    return out
+def fully_qualified_name(name: str, namespace: str = '') -> str:
+    """``/robot1/planner_node`` for node ``name`` in ``namespace`` ('' is the root)."""
+    return f'{namespace}/{name}'
 
 
-def node_command(name: str, params_file: str, overrides: dict) -> list:
-    """The command line that runs node ``name`` in a process of its own."""
-    return [sys.executable, '-m', NODES[name][0], '--ros-args', '--params-file', params_file,
-            *ros_param_args(overrides)]
+def write_overrides(path, name: str, values: dict, namespace: str = '') -> str:
+    """Write ``values`` as a ROS parameter file for node ``name`` alone; return the path.
+
+    Keyed by the node's fully qualified name, as launch_ros keys a node's dict parameters:
+    rclpy applies the matching keys of all parameter files in the order they first appear,
+    so a key new to the stack's file, in a file given after it, wins over its
+    ``/**/name`` section. ``-p name:=value`` would not: it goes into ``/**``, which the
+    file names first.
+    """
+    import yaml
+    doc = {fully_qualified_name(name, namespace): {'ros__parameters': dict(values)}}
+    Path(path).write_text(yaml.safe_dump(doc, default_flow_style=None))
+    return str(path)
 
 
-def start_processes(args, overrides) -> list:
-    """Start every node in its own Python process; return the Popen handles."""
+def node_command(name: str, params_file: str, overrides: dict, namespace: str = '',
+                 directory=None) -> list:
+    """The command line that runs node ``name`` in a process of its own.
+
+    ``overrides`` win over ``params_file``; they go into ``<directory>/<name>.yaml`` (a new
+    temporary file when no directory is given).
+    """
+    if directory is None:
+        fd, path = tempfile.mkstemp(prefix=f'mdp_planner_{name}_', suffix='.yaml')
+        os.close(fd)
+    else:
+        path = Path(directory) / f'{name}.yaml'
+    cmd = [sys.executable, '-m', NODES[name][0], '--ros-args']
+    if namespace:
+        cmd += ['-r', f'__ns:={namespace}']
+    return cmd + ['--params-file', params_file, '--params-file',
+                  write_overrides(path, name, overrides, namespace)]
+
+
+def start_processes(args, overrides) -> dict:
+    """Start every node in its own Python process; return {name: Popen}.
+
+    Each process's override file lies beside the run's log, for a look at what it got.
+    """
     quiet = [] if args.verbose else ['--disable-stdout-logs']
-    return [subprocess.Popen(node_command(name, args.params_file, overrides[name]) + quiet,
-                             stdout=subprocess.DEVNULL, start_new_session=True)
-            for name in args.nodes]
+    folder = args.log_path.parent / 'params'
+    folder.mkdir(parents=True, exist_ok=True)
+    return {name: subprocess.Popen(
+        node_command(name, args.params_file, overrides[name], args.namespace, folder) + quiet,
+        stdout=subprocess.DEVNULL, start_new_session=True) for name in args.nodes}
 
 
 def make_nodes(names, overrides) -> list:
@@ -185,8 +249,8 @@ def stop_tap(tap, args) -> None:
         print(f'bag written to {args.bag}')
 
 
-def run(args) -> RunRecord:
-    """Start the stack, drive to the goal, return the record."""
+def run(args):
+    """Start the stack, drive to the goal; return (record, why it failed or '')."""
     import rclpy
     from rclpy.parameter import Parameter
 
@@ -202,11 +266,13 @@ def run(args) -> RunRecord:
     args.log_path = Path(args.log_dir or default_log_dir(args.record)) / 'stack.log'
     console = Console(show_progress=not args.quiet)
     console.line(f'node logs: {args.log_path}')
+    # A namespace remap here applies to every node of this process, the monitor included.
     rclpy.init(args=['--ros-args', '--params-file', args.params_file]
+               + (['-r', f'__ns:={args.namespace}'] if args.namespace else [])
                + ([] if args.verbose else ['--disable-stdout-logs']))
     # Verbose runs print every line through rcutils already; the sink then only files them.
     log_sink = LogSink(args.log_path, terminal_level=1000 if args.verbose else 30)
-    procs = start_processes(args, overrides) if args.processes else []
+    procs = start_processes(args, overrides) if args.processes else {}
     nodes = [log_sink] + ([] if args.processes else make_nodes(args.nodes, overrides))
     monitor = None
     if not args.serve:
@@ -219,6 +285,7 @@ def run(args) -> RunRecord:
     executors.start()
     wall0 = time.monotonic()
     last_print = 0.0
+    failure = ''
     try:
         while time.monotonic() - wall0 < args.timeout and not (monitor and monitor.done.is_set()):
             if monitor:
@@ -229,25 +296,34 @@ def run(args) -> RunRecord:
             if monitor and time.monotonic() - last_print > 0.5:
                 last_print = time.monotonic()
                 console.progress(monitor.progress_line())
-            if any(p.poll() is not None for p in procs):
-                record.events.append('a node process exited early')
+            exited = [(name, p.returncode) for name, p in procs.items()
+                      if p.poll() is not None]
+            if exited:
+                failure = ', '.join(f'{name} exited early (exit code {code})'
+                                    for name, code in exited)
+                record.events.append(failure)
                 break
         # Let the controller bring the robot to rest and the last messages land.
         settle = time.monotonic()
         while monitor and monitor.done.is_set() and time.monotonic() - settle < 1.0:
             time.sleep(0.05)
+        if monitor and monitor.failure:
+            failure = monitor.failure
+        elif monitor and not monitor.done.is_set() and not failure:
+            failure = f'the goal was not reached within --timeout {args.timeout:g} s'
     except KeyboardInterrupt:
         record.events.append('interrupted')
+        failure = 'interrupted'
     finally:
         record.wall_time = time.monotonic() - wall0
         console.drain(log_sink)
         if monitor:
             console.end_progress(monitor.progress_line())
         executors.shutdown()
-        for proc in procs:
+        for proc in procs.values():
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGINT)
-        for proc in procs:
+        for proc in procs.values():
             try:
                 proc.wait(timeout=5)
             except subprocess.TimeoutExpired:
@@ -255,7 +331,7 @@ def run(args) -> RunRecord:
         rclpy.try_shutdown()
         console.drain(log_sink)
         stop_tap(tap, args)
-    return record
+    return record, failure
 
 
 def _interrupt(signum, frame):
@@ -272,7 +348,7 @@ def main(argv=None):
         if '--ros-args' in argv:
             argv = argv[:argv.index('--ros-args')]
     args = parse_args(argv)
-    record = run(args)
+    record, failure = run(args)
     if args.serve:
         print(f'node logs: {args.log_path}')
         return
@@ -285,6 +361,8 @@ def main(argv=None):
         render(record, args.png)
         print(f'picture written to {args.png}')
     print(f'node logs: {args.log_path}')
+    if failure and not record.success:
+        print(f'failed: {failure}', file=sys.stderr, flush=True)
     sys.exit(0 if record.success else 1)
 
 

@@ -5,17 +5,22 @@ robot's odometry are there, publishes ``goal_pose``, optionally places blockers 
 first plan (``blockers``, geometry_msgs/PoseArray, read by sim_node), and records every
 plan, route and pose (sim time), and the walkers' poses (``walker_poses``), into a
 :class:`~mdp_planner.tools.record.RunRecord`.
+An empty plan after the goal means the planner rejected it: the run ends at once, with the
+reason the planner logged (its last error on ``/rosout``, which is global like ``/clock``).
 """
 
 from __future__ import annotations
 
 import math
 import threading
+import time
 
 from geometry_msgs.msg import Pose, PoseArray, PoseStamped
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry, Path
+from rcl_interfaces.msg import Log
 from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import UInt32
 from visualization_msgs.msg import MarkerArray
 
@@ -28,13 +33,24 @@ from mdp_planner.tools.record import RunRecord
 
 STOPPED_SPEED = 0.02  # [m/s, rad/s] below this the robot counts as at rest
 ETA_WINDOW = 5.0  # [s] sim time over which the progress line averages the speed
+REASON_WAIT = 2.0  # [s wall] after an empty plan, how long the planner's logged reason may lag
+# Lines logged from now on only: an error from an earlier run is no reason for this one.
+ROSOUT_NEW = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def logger_name(namespace: str, node_name: str) -> str:
+    """The rcl logger name (``name`` on /rosout) of node ``node_name`` in ``namespace``.
+
+    ``/robot1`` and ``planner_node`` give ``robot1.planner_node``; the root gives the node name.
+    """
+    return '.'.join([part for part in namespace.split('/') if part] + [node_name])
 
 
 class StackMonitor(Node):
     """Drive one goal through the stack and keep the record."""
 
     def __init__(self, record: RunRecord, blockers=(), demo_blocker=False, goal_subscribers=1,
-                 **kwargs):
+                 planner_name='planner_node', **kwargs):
         super().__init__('stack_monitor', **kwargs)
         self.params = ParameterSet(self, [
             Param('goal_tolerance', 0.3, 'Distance to the goal [m] that counts as arrived',
@@ -53,6 +69,10 @@ class StackMonitor(Node):
         self.pose = None
         self.goal_sent = False
         self.done = threading.Event()
+        self.failure = ''           # why the run ended without success, once it has
+        self.planner_logger = logger_name(self.get_namespace(), planner_name)
+        self._planner_error = ''    # the planner's last error since the goal
+        self._rejected_at = None    # [s wall] when an empty plan answered the goal
         self.last_progress = ''
         self.goal_pub = self.create_publisher(PoseStamped, 'goal_pose', RELIABLE)
         self.blocker_pub = self.create_publisher(PoseArray, 'blockers', RELIABLE)
@@ -63,6 +83,7 @@ class StackMonitor(Node):
         self.create_subscription(Path, 'route', self.route_callback, RELIABLE)
         self.create_subscription(UInt32, 'collisions', self.collisions_callback, RELIABLE)
         self.create_subscription(PoseArray, 'walker_poses', self.walkers_callback, RELIABLE)
+        self.create_subscription(Log, '/rosout', self.rosout_callback, ROSOUT_NEW)
         self.create_timer(0.2, self.timer_callback)
 
     def now_s(self) -> float:
@@ -110,6 +131,15 @@ class StackMonitor(Node):
             if first and len(points) >= 2 and self.demo_blocker:
                 self.blockers.append(self._demo_blocker_pose(points))
                 self._publish_blockers()
+        # A latched empty plan from before the goal is no answer to it.
+        if self.goal_sent and len(points) == 0 and self._rejected_at is None:
+            self._rejected_at = time.monotonic()
+            self._check_rejection()
+
+    def rosout_callback(self, msg):
+        if self.goal_sent and msg.name == self.planner_logger and msg.level >= Log.ERROR:
+            self._planner_error = msg.msg
+            self._check_rejection()
 
     def route_callback(self, msg):
         with self.lock:
@@ -146,6 +176,18 @@ class StackMonitor(Node):
                                                                   self.blockers]})
         self.record.events.append(f'{self.now_s():.2f}: {len(self.blockers)} blocker(s) placed')
 
+    def _check_rejection(self):
+        """End the run once an empty plan answered the goal and its reason is in (or late)."""
+        if self._rejected_at is None or self.done.is_set():
+            return
+        if not self._planner_error and time.monotonic() - self._rejected_at < REASON_WAIT:
+            return
+        reason = self._planner_error or 'it published an empty plan (no error on /rosout)'
+        with self.lock:
+            self.failure = f'goal rejected by the planner: {reason}'
+            self.record.events.append(f'{self.now_s():.2f}: {self.failure}')
+        self.done.set()
+
     def timer_callback(self):
         if not self.goal_sent:
             ready = (self.have_map and self.pose is not None and self.record.roadmap is not None
@@ -153,6 +195,7 @@ class StackMonitor(Node):
             if ready:
                 self.send_goal()
             return
+        self._check_rejection()
         self.last_progress = self.progress_line()
 
     def send_goal(self):
