@@ -36,9 +36,10 @@ STACK = [sys.executable, '-m', 'mdp_planner.bringup', '--quiet']
 class PlanWatcher:
     """An independent ROS node that records every `plan` (and optionally `cmd_vel`)."""
 
-    def __init__(self, executor, name=None):
+    def __init__(self, executor, name=None, namespace=''):
         import rclpy
-        self.node = rclpy.create_node(name or f'watcher_{uuid.uuid4().hex[:8]}')
+        self.node = rclpy.create_node(name or f'watcher_{uuid.uuid4().hex[:8]}',
+                                      namespace=namespace)
         executor.add_node(self.node)
         self.plans = []
         self.cmds = []

@@ -1,0 +1,217 @@
+"""The ``stack`` bringup as a ROS 2 user drives it: namespaces, overrides, no silent fallbacks.
+
+Each drive starts ``stack`` in a subprocess on this test session's domain; the test reads
+the nodes' parameters through their parameter services and watches their topics, as any
+other node would.
+"""
+
+import ast
+import math
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+import yaml
+from conftest import DEFAULT_MAP, MAPS, PARAMS, ROOT
+from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
+from rcl_interfaces.srv import GetParameters
+from rclpy.parameter import parameter_value_to_python
+from test_stack import STACK, PlanWatcher, assert_valid_plan, check_arrival, scenario
+
+from mdp_planner.bringup import NODES, node_command
+from mdp_planner.bringup.monitor import logger_name
+from mdp_planner.core.occupancy import OccupancyGrid
+from mdp_planner.nodes.qos import LATCHED
+from mdp_planner.tools.record import RunRecord
+
+
+class StackRun:
+    """``stack`` in a subprocess; the test spins its own executor meanwhile."""
+
+    def __init__(self, executor, args, timeout):
+        self.executor = executor
+        self.deadline = time.monotonic() + timeout
+        self.started = time.monotonic()
+        self.proc = subprocess.Popen(STACK + list(args), stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True,
+                                     start_new_session=True)
+
+    def spin_until(self, predicate):
+        """Spin until ``predicate()``, the stack's exit or the deadline; the predicate."""
+        while not predicate() and self.proc.poll() is None and time.monotonic() < self.deadline:
+            self.executor.spin_once(timeout_sec=0.05)
+        return predicate()
+
+    def finish(self):
+        """Wait for the stack (Ctrl-C at the deadline); return (exit code, output, wall s)."""
+        self.spin_until(lambda: False)
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGINT)
+        try:
+            out, _ = self.proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            out, _ = self.proc.communicate()
+        return self.proc.returncode, out, time.monotonic() - self.started
+
+
+def read_parameters(run, node, fqn, names):
+    """``names`` of node ``fqn`` through its ``get_parameters`` service, as Python values."""
+    client = node.create_client(GetParameters, f'{fqn}/get_parameters')
+    assert run.spin_until(client.service_is_ready), f'no parameter service for {fqn}'
+    future = client.call_async(GetParameters.Request(names=list(names)))
+    assert run.spin_until(future.done), f'{fqn}/get_parameters did not answer'
+    return dict(zip(names, (parameter_value_to_python(v) for v in future.result().values)))
+
+
+def check_file_values(run, node, namespace, doc):
+    """Every node in ``namespace`` holds the value ``doc`` gives it, one parameter each."""
+    checks = {'map_node': 'n_samples', 'planner_node': 'pso_particles',
+              'decision_node': 'q_learning_steps', 'controller_node': 'controller_type',
+              'sim_node': 'max_real_time_factor'}
+    for name, param in checks.items():
+        want = doc[f'/**/{name}']['ros__parameters'][param]
+        got = read_parameters(run, node, f'{namespace}/{name}', [param])[param]
+        assert got == want, (name, param, got, want)
+
+
+def test_overrides_win_over_the_params_file_in_any_namespace(ros, tmp_path):
+    from mdp_planner.nodes.planner_node import PlannerNode
+    overrides = {'smoothing': 'none', 'start': [1.0, 2.0, 0.5], 'use_sim_time': True}
+    for namespace in ('', '/robot1', '/fleet/robot2'):
+        cmd = node_command('planner_node', str(PARAMS), overrides, namespace, tmp_path)
+        node = PlannerNode(cli_args=cmd[cmd.index('--ros-args'):])
+        try:
+            assert node.get_fully_qualified_name() == f'{namespace}/planner_node'
+            assert node.params['smoothing'] == 'none'
+            assert list(node.params['start']) == [1.0, 2.0, 0.5]
+            assert node.get_parameter('use_sim_time').value is True
+            # The file's own values still apply: /**/planner_node and /** alike.
+            assert node.params['connect_k'] == 10 and node.params['robot_radius'] == 0.2
+        finally:
+            node.destroy_node()
+    # Why an override file and not -p: a -p rule lands in /**, which the file names
+    # first, so its /**/planner_node section wins (rclpy's order of first appearance).
+    node = PlannerNode(cli_args=['--ros-args', '--params-file', str(PARAMS),
+                                 '-p', 'smoothing:=none'])
+    try:
+        assert node.params['smoothing'] == 'shortcut'
+    finally:
+        node.destroy_node()
+
+
+def test_namespaced_stack_takes_the_params_file_and_drives(executor, tmp_path):
+    # The shipped file's keys, with values no node has by default in every section.
+    doc = yaml.safe_load(PARAMS.read_text())
+    doc['/**/map_node']['ros__parameters']['n_samples'] = 1999   # unused: by-area sampling
+    doc['/**/planner_node']['ros__parameters']['pso_particles'] = 23   # unused: shortcut
+    doc['/**/decision_node']['ros__parameters']['q_learning_steps'] = 19999
+    params = tmp_path / 'params.yaml'
+    params.write_text(yaml.safe_dump(doc))
+    watcher = PlanWatcher(executor, namespace='/robot1')
+    record_path = tmp_path / 'run.json'
+    run = StackRun(executor, ['--namespace', 'robot1', '--params-file', str(params),
+                              '--goal', '0.55', '0.55', '0', '--timeout', '70',
+                              '--record', str(record_path)], timeout=90)
+    check_file_values(run, watcher.node, '/robot1', doc)
+    assert run.spin_until(lambda: watcher.plans), 'no plan on /robot1/plan'
+    topics = dict(watcher.node.get_topic_names_and_types())
+    code, out, _ = run.finish()
+    assert '/clock' in topics and '/robot1/clock' not in topics, sorted(topics)
+    assert '/robot1/odom' in topics and '/odom' not in topics, sorted(topics)
+    assert_valid_plan(watcher.plans[0], OccupancyGrid.from_yaml(str(DEFAULT_MAP)),
+                      np.array([-2.0, -0.5, 0.0]), np.array([0.55, 0.55, 0.0]))
+    check_arrival(RunRecord.load(str(record_path)), code, out)
+
+
+def test_processes_take_map_start_and_overrides(executor, tmp_path):
+    # The README's case: --map, --start and a -p that the params file also sets, one
+    # process per node (there the file's node sections used to beat them), in a namespace.
+    map_path = MAPS / 'depot.yaml'
+    grid, start, goal = scenario(map_path)
+    watcher = PlanWatcher(executor, namespace='/robot2')
+    maps = []
+    watcher.node.create_subscription(OccupancyGridMsg, 'map', maps.append, LATCHED)
+    record_path = tmp_path / 'run.json'
+    run = StackRun(executor, ['--processes', '--namespace', '/robot2', '--map', str(map_path),
+                              '--start', *map(str, start), '--goal', *map(str, goal),
+                              '-p', 'planner_node:smoothing:=none', '--timeout', '75',
+                              '--record', str(record_path)], timeout=95)
+    got = read_parameters(run, watcher.node, '/robot2/planner_node', ['smoothing'])
+    assert got['smoothing'] == 'none'
+    got = read_parameters(run, watcher.node, '/robot2/sim_node', ['start_pose', 'yaml_filename'])
+    assert np.allclose(got['start_pose'], start) and got['yaml_filename'] == str(map_path)
+    assert run.spin_until(lambda: maps and watcher.plans), 'no map or no plan'
+    code, out, _ = run.finish()
+    assert (maps[-1].info.width, maps[-1].info.height) == (grid.width, grid.height)
+    assert_valid_plan(watcher.plans[0], grid, start, goal)
+    record = RunRecord.load(str(record_path))
+    assert math.dist(record.trajectory[0][1:3], start[:2]) < 0.05
+    check_arrival(record, code, out)
+
+
+def test_rejected_goal_ends_the_run_at_once_with_the_reason(executor, tmp_path):
+    record_path = tmp_path / 'run.json'
+    run = StackRun(executor, ['--goal', '50', '50', '0', '--timeout', '150',
+                              '--record', str(record_path)], timeout=170)
+    code, out, wall = run.finish()
+    assert code == 1, out[-3000:]
+    assert wall < 60, out[-3000:]   # the stack's start-up and the planner's answer
+    assert 'failed: goal rejected by the planner' in out and 'outside the map' in out, out
+    record = RunRecord.load(str(record_path))
+    assert not record.success and record.goal_time is not None
+    assert any('outside the map' in e for e in record.events), record.events
+
+
+@pytest.mark.parametrize('case', ['missing file', 'missing image'])
+def test_a_map_that_cannot_load_stops_the_stack_before_any_node(executor, tmp_path, case):
+    if case == 'missing file':
+        map_path = tmp_path / 'nonexistent.yaml'
+    else:
+        map_path = tmp_path / 'broken.yaml'
+        map_path.write_text(yaml.safe_dump({'image': 'gone.pgm', 'resolution': 0.05,
+                                            'origin': [0.0, 0.0, 0.0], 'negate': 0,
+                                            'occupied_thresh': 0.65, 'free_thresh': 0.25}))
+    seen = set()
+    watcher = PlanWatcher(executor)
+
+    def look():
+        seen.update(watcher.node.get_node_names())
+        return False
+    run = StackRun(executor, ['--map', str(map_path), '--log-dir', str(tmp_path / 'logs'),
+                              '--record', str(tmp_path / 'run.json')], timeout=30)
+    run.spin_until(look)
+    code, out, wall = run.finish()
+    assert code == 2 and str(map_path) in out, out
+    assert not seen & set(NODES), seen
+    assert not (tmp_path / 'logs').exists() and not (tmp_path / 'run.json').exists()
+
+
+def test_monitor_knows_the_planner_logger_name():
+    # rcl's logger names, the ``name`` field of /rosout: namespace parts joined by dots.
+    assert logger_name('/', 'planner_node') == 'planner_node'
+    assert logger_name('/robot1', 'planner_node') == 'robot1.planner_node'
+    assert logger_name('/fleet/robot2', 'planner_node') == 'fleet.robot2.planner_node'
+
+
+def test_launch_file_takes_the_arguments_a_distro_user_passes():
+    # launch_ros is not among the pip wheels: read the file rather than run it.
+    tree = ast.parse((ROOT / 'launch' / 'stack.launch.py').read_text())
+    calls = [n for n in ast.walk(tree) if isinstance(n, ast.Call)]
+
+    def named(name):
+        return [c for c in calls if getattr(c.func, 'id', getattr(c.func, 'attr', '')) == name]
+    declared = {c.args[0].value for c in named('DeclareLaunchArgument')}
+    assert declared == {'namespace', 'use_sim_time', 'use_sim', 'params_file', 'map'}
+    nodes = named('Node')
+    names = {kw.value.value for c in nodes for kw in c.keywords if kw.arg == 'name'}
+    assert names == set(NODES)
+    for call in nodes:
+        keywords = {kw.arg: kw.value for kw in call.keywords}
+        assert ast.unparse(keywords['namespace']) == 'namespace', ast.unparse(call)
+    sim = next(c for c in nodes if any(kw.arg == 'name' and kw.value.value == 'sim_node'
+                                       for kw in c.keywords))
+    assert 'use_sim' in ast.unparse(sim), 'sim_node must start only with use_sim'
