@@ -123,5 +123,6 @@ def run_node(module, params_yaml, tmp_path, *args):
 ])
 def test_bad_params_file_stops_the_node_with_the_reason(tmp_path, module, params_yaml, words):
     code, output = run_node(module, params_yaml, tmp_path)
-    assert code != 0, output
+    assert code == 1, output
     assert '[ERROR]' in output and all(w in output for w in words), output
+    assert 'Traceback' not in output, output   # a clean exit with the reason, not a crash

@@ -11,7 +11,6 @@ after every map or roadmap change.
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -318,11 +317,7 @@ class MapNode(Node):
 
 def main(args=None):
     """Run map_node until interrupted; exit 1 when the map or a parameter is invalid."""
-    try:
-        spin_node(MapNode, args)
-    except (MapLoadError, ParameterError) as exc:
-        # Already logged by the node; the exit status tells a launcher or the shell.
-        sys.exit(f'map_node: {exc}')
+    spin_node(MapNode, args)
 
 
 if __name__ == '__main__':

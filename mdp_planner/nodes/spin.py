@@ -6,17 +6,29 @@ own, as ``component_container_isolated`` does (:class:`IsolatedExecutors` says w
 
 from __future__ import annotations
 
+import sys
 import threading
 
 import rclpy
 from rclpy.executors import (ExternalShutdownException, ShutdownException,
                              SingleThreadedExecutor)
 
+from mdp_planner.core.occupancy import MapLoadError
+from mdp_planner.nodes.parameters import ParameterError
+
 
 def spin_node(node_class, args=None):
-    """Initialise rclpy, spin ``node_class()`` until Ctrl-C or shutdown, clean up."""
+    """Initialise rclpy, spin ``node_class()`` until Ctrl-C or shutdown, clean up.
+
+    A node that cannot start (a bad parameter value, a map that does not load) has logged
+    why; the process then exits with status 1 and that reason, never with the defaults.
+    """
     rclpy.init(args=args)
-    node = node_class()
+    try:
+        node = node_class()
+    except (MapLoadError, ParameterError) as exc:
+        rclpy.try_shutdown()
+        sys.exit(f'{node_class.__name__}: {exc}')
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
