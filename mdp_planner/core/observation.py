@@ -8,6 +8,8 @@ stores its own in its metadata). ``LocalNavEnv`` trains on :func:`build_observat
 from __future__ import annotations
 
 import math
+import numbers
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Optional, Sequence, Tuple
 
@@ -29,6 +31,18 @@ class ObservationConfig:
     max_angular: float = 2.84  # [rad/s] angular velocity that reads 1; action scale
     control_dt: float = 0.1  # [s] one action per this much time
 
+    def __post_init__(self):
+        # A model file's metadata sets these: a bad value must fail here, not as a division
+        # by zero or a NaN observation at every control step.
+        n = self.n_sectors
+        if not isinstance(n, numbers.Integral) or isinstance(n, bool) or n < 1:
+            raise ValueError(f'n_sectors must be an integer >= 1, got {n!r:.50}')
+        for f in fields(self)[1:]:
+            value = getattr(self, f.name)
+            if not (isinstance(value, numbers.Real) and not isinstance(value, bool)
+                    and math.isfinite(value) and value > 0.0):
+                raise ValueError(f'{f.name} must be a finite number > 0, got {value!r:.50}')
+
     @property
     def size(self) -> int:
         """Length of the observation vector."""
@@ -40,7 +54,12 @@ class ObservationConfig:
 
     @classmethod
     def from_dict(cls, values: Optional[dict]) -> 'ObservationConfig':
-        """Settings from a model's metadata: missing keys are defaults, unknown ones ignored."""
+        """Settings from a model's metadata: missing keys are defaults, unknown ones ignored.
+
+        Raises ValueError for values that are not a mapping or not valid settings.
+        """
+        if values is not None and not isinstance(values, Mapping):
+            raise ValueError(f'observation settings must be a mapping, got {values!r:.50}')
         names = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in (values or {}).items() if k in names})
 

@@ -11,6 +11,7 @@ The interface is stable-baselines3's: ``TD3(env, ...)``, ``learn``, ``predict``,
 from __future__ import annotations
 
 import collections
+import inspect
 import math
 import os
 import tempfile
@@ -28,6 +29,8 @@ from mdp_planner.core.td3_kernel import FusedUpdate, subnormals_flushed
 
 FORMAT = 'mdp_planner.td3'
 FORMAT_VERSION = 1
+MAX_LAYER_WIDTH = 65536  # units in one hidden layer of a model file we agree to build
+MAX_NETWORK_PARAMETERS = 50_000_000  # of a network built from a model file (200 MB float32)
 
 
 class ModelLoadError(ValueError):
@@ -516,21 +519,30 @@ class TD3:
         restored when the file has one and ``replay_buffer`` is True.
         """
         state = read_model_file(path)
-        hp = dict(state['hyperparameters'])
-        noise = hp.pop('action_noise')
-        if noise is not None:
-            noise = NormalActionNoise(noise['mean'], noise['sigma'])
-        obs_space = _space_from_dict(state['observation_space'])
-        act_space = _space_from_dict(state['action_space'])
+        # A well-formed torch file can still hold anything: every failure below is the
+        # file's, and reported as such (a node falls back on ModelLoadError alone).
+        try:
+            hp = dict(state['hyperparameters'])
+            noise = hp.pop('action_noise')
+            if noise is not None:
+                noise = NormalActionNoise(noise['mean'], noise['sigma'])
+            obs_space = _space_from_dict(state['observation_space'])
+            act_space = _space_from_dict(state['action_space'])
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+            raise ModelLoadError(f'{path}: malformed hyperparameters or spaces '
+                                 f'({type(exc).__name__}: {exc})') from exc
         if env is not None and (env.observation_space.shape != obs_space.shape
                                 or env.action_space.shape != act_space.shape):
             raise ModelLoadError(f'{path}: the model was trained for observations '
                                  f'{obs_space.shape} and actions {act_space.shape}, the env '
                                  f'has {env.observation_space.shape} and '
                                  f'{env.action_space.shape}')
-        model = cls(env, action_noise=noise, device=device, observation_space=obs_space,
-                    action_space=act_space, **hp)
+        default_arch = inspect.signature(cls).parameters['net_arch'].default
+        _check_architecture(path, hp.get('net_arch', default_arch), state['actor'], obs_space,
+                            act_space)
         try:
+            model = cls(env, action_noise=noise, device=device, observation_space=obs_space,
+                        action_space=act_space, **hp)
             model.actor.load_state_dict(state['actor'])
             model.actor_target.load_state_dict(state.get('actor_target', state['actor']))
             if 'critic' in state:
@@ -545,14 +557,56 @@ class TD3:
                 model.torch_rng.set_state(state['torch_rng'])
             if 'replay_buffer' in state and replay_buffer and env is not None:
                 model.replay_buffer.load_state_dict(state['replay_buffer'])
-        except (RuntimeError, KeyError, ValueError, TypeError) as exc:
-            raise ModelLoadError(f'{path}: the model file does not match its own '
-                                 f'hyperparameters ({exc})') from exc
-        model.num_timesteps = int(state['num_timesteps'])
+            model.num_timesteps = int(state['num_timesteps'])
+            model.metadata = dict(state.get('metadata', {}))
+            if not all(torch.isfinite(p).all() for p in model.actor.parameters()):
+                raise ValueError('the actor has non-finite weights')
+        except ModelLoadError:
+            raise
+        except (RuntimeError, KeyError, ValueError, TypeError, AttributeError, IndexError,
+                OverflowError) as exc:
+            raise ModelLoadError(f'{path}: the model file is malformed or does not match its '
+                                 f'own hyperparameters ({type(exc).__name__}: {exc})') from exc
         # A resumed run starts a fresh episode, seeded from where it stopped.
         model._pending_reset_seed = model.seed + model.num_timesteps
-        model.metadata = dict(state.get('metadata', {}))
         return model
+
+
+def _check_architecture(path: str, net_arch, actor_state, obs_space, act_space):
+    """Raise ModelLoadError unless ``net_arch`` builds networks of a sane, stored size.
+
+    Checked before anything is allocated: a crafted file may ask for layers of 10**7
+    units. The actor must have exactly the parameters stored in the file; the critic
+    (which an acting model also builds) at most MAX_NETWORK_PARAMETERS.
+    """
+    def sizes(arch, what):
+        arch = list(arch)
+        if not all(isinstance(n, int) and not isinstance(n, bool) and 0 < n <= MAX_LAYER_WIDTH
+                   for n in arch):
+            raise ModelLoadError(f'{path}: {what} layer sizes must be integers in '
+                                 f'1..{MAX_LAYER_WIDTH}, got {arch!r:.100}')
+        return arch
+
+    def n_params(layers):
+        return sum((a + 1) * b for a, b in zip(layers[:-1], layers[1:]))
+
+    try:
+        pi, qf = ((net_arch['pi'], net_arch['qf']) if isinstance(net_arch, dict)
+                  else (net_arch, net_arch))
+        pi, qf = sizes(pi, 'actor'), sizes(qf, 'critic')
+        stored = sum(int(t.numel()) for t in actor_state.values())
+        obs_dim, act_dim = int(obs_space.shape[0]), int(act_space.shape[0])
+    except (KeyError, TypeError, AttributeError, IndexError) as exc:
+        raise ModelLoadError(f'{path}: malformed net_arch, actor weights or spaces '
+                             f'({type(exc).__name__}: {exc})') from exc
+    actor = n_params([obs_dim, *pi, act_dim])
+    critic = 2 * n_params([obs_dim + act_dim, *qf, 1])
+    if actor != stored:
+        raise ModelLoadError(f'{path}: net_arch {pi} makes an actor of {actor} parameters, '
+                             f'the file stores {stored}')
+    if critic > MAX_NETWORK_PARAMETERS:
+        raise ModelLoadError(f'{path}: net_arch {qf} makes a critic of {critic} parameters, '
+                             f'more than {MAX_NETWORK_PARAMETERS}')
 
 
 def read_model_file(path: str) -> dict:
