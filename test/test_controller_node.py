@@ -36,6 +36,20 @@ def make_sim(executor):
     return node
 
 
+def scan_message(ranges=None, n=360, **fields):
+    """A full-circle scan of ``n`` beams; ``fields`` override LaserScan fields (angle_min...)."""
+    from sensor_msgs.msg import LaserScan
+    msg = LaserScan()
+    msg.header.frame_id = 'base_scan'
+    msg.angle_min, msg.angle_increment = 0.0, 2 * math.pi / n
+    msg.angle_max = msg.angle_increment * (n - 1)
+    msg.range_min, msg.range_max = 0.12, 3.5
+    msg.ranges = [float('inf')] * n if ranges is None else [float(r) for r in ranges]
+    for name, value in fields.items():
+        setattr(msg, name, value)
+    return msg
+
+
 class Probe:
     """Publishes routes (and, without sim_node, odometry and scans); records cmd_vel."""
 
@@ -56,7 +70,7 @@ class Probe:
         self.scan_pub = self.node.create_publisher(LaserScan, 'scan', SENSOR)
         self.node.create_subscription(Twist, 'cmd_vel', self.cmds.append, RELIABLE)
         self.node.create_subscription(Odometry, 'odom', self.odom.append, RELIABLE)
-        self._odom, self._scan = Odometry, LaserScan
+        self._odom = Odometry
 
     def path(self, points):
         from mdp_planner.nodes.conversions import path_to_msg
@@ -77,14 +91,8 @@ class Probe:
         msg.twist.twist.linear.x = float(v)
         self.odom_pub.publish(msg)
 
-    def send_scan(self, ranges=None, n=360):
-        msg = self._scan()
-        msg.header.frame_id = 'base_scan'
-        msg.angle_min, msg.angle_increment = 0.0, 2 * math.pi / n
-        msg.angle_max = msg.angle_increment * (n - 1)
-        msg.range_min, msg.range_max = 0.12, 3.5
-        msg.ranges = [float('inf')] * n if ranges is None else [float(r) for r in ranges]
-        self.scan_pub.publish(msg)
+    def send_scan(self, ranges=None, n=360, **fields):
+        self.scan_pub.publish(scan_message(ranges, n, **fields))
 
     def pose(self):
         p = self.odom[-1].pose.pose.position
@@ -95,14 +103,26 @@ class Probe:
         return abs(t.linear.x) + abs(t.angular.z)
 
 
-def feed(probe, pose, until, timeout=5.0, scan=None):
-    """Publish odometry at ``pose`` and a scan every spin until ``until()`` (wall timeout)."""
+def feed(probe, pose, until, timeout=5.0, scan=None, scan_fields=None, scans=True):
+    """Publish odometry at ``pose`` and a scan every spin until ``until()`` (wall timeout).
+
+    ``scan_fields`` override fields of each scan; ``scans=False`` sends odometry only.
+    """
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and not until():
         probe.send_odom(*pose)
-        probe.send_scan(scan)
+        if scans:
+            probe.send_scan(scan, **(scan_fields or {}))
         probe.executor.spin_once(timeout_sec=0.02)
     return until()
+
+
+def all_finite_within(cmds, max_linear=0.22, max_angular=2.84):
+    """Every command finite, |v| <= max_linear [m/s] and |omega| <= max_angular [rad/s]."""
+    return all(math.isfinite(c.linear.x) and math.isfinite(c.angular.z)
+               and abs(c.linear.x) <= max_linear and abs(c.angular.z) <= max_angular
+               and c.linear.y == c.linear.z == c.angular.x == c.angular.y == 0.0
+               for c in cmds)
 
 
 @pytest.mark.parametrize('controller', ['td3', 'pure_pursuit'])
@@ -156,7 +176,7 @@ def test_nan_odometry_and_silence_stop_it(ros, executor, capfd):
     n = len(probe.cmds)
     spin_until(executor, lambda: False, timeout=0.5)
     assert len(probe.cmds) == n, 'one zero Twist, then nothing until odometry is good again'
-    assert 'non-finite odometry' in capfd.readouterr().err
+    assert 'dropped odom: non-finite position' in capfd.readouterr().err
     # Good odometry again: it drives; then silence beyond odom_timeout stops it.
     assert feed(probe, (0.1, 0.0, 0.0), lambda: probe.cmds[-1].linear.x > 0)
     assert spin_until(executor, lambda: probe.cmds[-1].linear.x == 0.0, timeout=3.0)
@@ -277,3 +297,232 @@ def test_observation_equals_the_training_environment_s(ros, executor):
             break
     assert step >= 10 and moving >= 5
     assert ctrl.params['lookahead'] == env.lookahead == ctrl.obs_config.lookahead
+
+
+ORIGIN = (0.0, 0.0, 0.0)  # [m, m, rad] the robot's pose in the tests without sim_node
+
+
+def driving(executor, controller, **params):
+    """A controller on the wall clock, driving a probe's 3 m route from ORIGIN: (ctrl, probe)."""
+    ctrl = make_controller(executor, sim_time=False, controller_type=controller, **params)
+    assert ctrl.active == controller
+    probe = Probe(executor)
+    probe.send_route([[0.0, 0.0], [3.0, 0.0]])
+    assert feed(probe, ORIGIN, lambda: probe.cmds and probe.cmds[-1].linear.x > 0)
+    return ctrl, probe
+
+
+BAD_SCANS = [{'angle_min': math.nan}, {'angle_min': -math.inf}, {'angle_increment': math.inf},
+             {'angle_increment': math.nan}, {'angle_increment': 1e308}, {'angle_increment': 0.0},
+             {'range_min': math.nan}, {'range_min': -1.0}, {'range_max': math.inf},
+             {'ranges': []}]
+
+
+@pytest.mark.parametrize('controller', ['td3', 'pure_pursuit'])
+def test_malformed_scans_are_dropped_and_it_keeps_driving(ros, executor, capfd, controller):
+    """A scan with non-finite or impossible geometry is dropped with a reason (issue 16.1)."""
+    _, probe = driving(executor, controller, scan_timeout=0.4)
+    pose = ORIGIN
+    for fields in BAD_SCANS:
+        probe.send_scan(**fields)
+        feed(probe, pose, lambda: False, timeout=0.2, scans=False)  # control steps run
+        n = len(probe.cmds)
+        assert feed(probe, pose, lambda: len(probe.cmds) > n + 1
+                    and probe.cmds[-1].linear.x > 0), fields
+    err = capfd.readouterr().err
+    assert 'dropped scan: non-finite angles' in err and 'dropped scan: range limits' in err
+    # The node's boundary check rejects each (the log shows a cause once per period).
+    from mdp_planner.nodes.validation import check_laser_scan
+    assert check_laser_scan(scan_message()) is None
+    reasons = [check_laser_scan(scan_message(**fields)) for fields in BAD_SCANS]
+    assert all(reasons), reasons
+    # Only malformed scans from now on: as good as none, the robot stops.
+    assert feed(probe, pose, lambda: probe.cmds[-1].linear.x == 0.0, timeout=3.0,
+                scan_fields={'angle_min': math.nan})
+    assert all_finite_within(probe.cmds)
+
+
+@pytest.mark.parametrize('controller', ['td3', 'pure_pursuit'])
+def test_silent_lidar_stops_every_controller(ros, executor, capfd, controller):
+    """Scans stop, odometry goes on: no forward motion on a stale scan (issue 16.3)."""
+    _, probe = driving(executor, controller, scan_timeout=0.3)
+    pose = ORIGIN
+    assert feed(probe, pose, lambda: probe.cmds[-1].linear.x == 0.0, timeout=3.0, scans=False)
+    n = len(probe.cmds)
+    feed(probe, pose, lambda: False, timeout=0.5, scans=False)
+    assert len(probe.cmds) == n, 'one zero Twist, then silence while the lidar is dead'
+    assert 'no recent scan' in capfd.readouterr().err
+    assert feed(probe, pose, lambda: probe.cmds[-1].linear.x > 0), 'scans again: it drives'
+
+
+@pytest.mark.parametrize('controller', ['td3', 'pure_pursuit'])
+def test_huge_coordinates_are_rejected_and_commands_stay_finite(ros, executor, capfd,
+                                                                controller):
+    """Finite but huge route points or odometry never reach the arithmetic (issue 16.2)."""
+    ctrl = make_controller(executor, sim_time=False, controller_type=controller)
+    probe = Probe(executor)
+    pose = ORIGIN
+    probe.plan_pub.publish(probe.path([[0.0, 0.0], [0.0, -1e300]]))
+    feed(probe, pose, lambda: False, timeout=0.5)
+    probe.send_route([[1e308, 1e308], [-1e308, -1e308]])
+    feed(probe, pose, lambda: False, timeout=0.5)
+    assert ctrl._tracker is None and all_finite_within(probe.cmds)
+    err = capfd.readouterr().err
+    assert 'dropped plan: position out of range' in err
+    assert 'dropped route: position out of range' in err
+    probe.send_route([[0.0, 0.0], [3.0, 0.0]])
+    assert feed(probe, pose, lambda: probe.cmds and probe.cmds[-1].linear.x > 0)
+    probe.send_route([[0.0, 0.0], [1e8, 0.0]])  # never half-applied: the old route stays
+    feed(probe, pose, lambda: False, timeout=0.3)
+    assert np.allclose(ctrl._tracker.goal, [3.0, 0.0])
+    assert feed(probe, (1e308, -1e308, 0.0), lambda: probe.cmds[-1].linear.x == 0.0)
+    assert 'dropped odom: position out of range' in capfd.readouterr().err
+    assert np.allclose(ctrl._tracker.goal, [3.0, 0.0])
+    assert feed(probe, pose, lambda: probe.cmds[-1].linear.x > 0)
+    assert all_finite_within(probe.cmds)
+
+
+def test_last_guard_stops_on_a_non_finite_or_failing_control_step(ros, executor, capfd,
+                                                                  monkeypatch):
+    """Whatever the controller computes, what goes out is finite and within the limits."""
+    ctrl, probe = driving(executor, 'pure_pursuit')
+    pose = ORIGIN
+    monkeypatch.setattr(ctrl._pursuit, 'command', lambda pose: (0.1, math.nan))
+    assert feed(probe, pose, lambda: probe.cmds[-1].linear.x == 0.0)
+    assert 'non-finite command' in capfd.readouterr().err
+    monkeypatch.setattr(ctrl._pursuit, 'command', lambda pose: (9.0, -90.0))
+    assert feed(probe, pose, lambda: probe.cmds[-1].linear.x > 0)
+    assert probe.cmds[-1].linear.x == 0.22 and probe.cmds[-1].angular.z == -2.84
+
+    def fail(pose):
+        raise ZeroDivisionError('float division by zero')
+    monkeypatch.setattr(ctrl._pursuit, 'command', fail)
+    assert feed(probe, pose, lambda: probe.cmds[-1].linear.x == 0.0)
+    assert 'control step failed: ZeroDivisionError' in capfd.readouterr().err
+    monkeypatch.undo()
+    assert feed(probe, pose, lambda: probe.cmds[-1].linear.x > 0)
+    assert all_finite_within(probe.cmds)
+
+
+def crafted_models(folder):
+    """Well-formed torch files of the shipped model with one part malformed: name -> path."""
+    import copy
+
+    import torch
+
+    from mdp_planner import package_paths
+    from mdp_planner.core.td3 import read_model_file
+    good = read_model_file(str(package_paths.shipped_model()))
+
+    def hp(change):
+        return lambda s: s['hyperparameters'].update(change)
+
+    changes = {
+        'no_action_noise': lambda s: s['hyperparameters'].pop('action_noise'),
+        'hyperparameters_list': lambda s: s.update(hyperparameters=[1, 2, 3]),
+        'unknown_hyperparameter': hp({'bogus': 1}),
+        'noise_a_number': hp({'action_noise': 3}),
+        'net_arch_strings': hp({'net_arch': ['wide']}),
+        'net_arch_vast': hp({'net_arch': [10 ** 7, 10 ** 7]}),  # 400 TB if built
+        'space_a_string': lambda s: s.update(observation_space='box'),
+        'timesteps_text': lambda s: s.update(num_timesteps='many'),
+        'timesteps_inf': lambda s: s.update(num_timesteps=math.inf),
+        'space_scalar': lambda s: s.update(observation_space={
+            'low': torch.tensor(0.0), 'high': torch.tensor(1.0), 'dtype': 'float32'}),
+        'actor_nan': lambda s: next(iter(s['actor'].values())).fill_(math.nan),
+        'actor_a_list': lambda s: s.update(actor=[1.0]),
+        'metadata_a_number': lambda s: s.update(metadata=5),
+    }
+    node_level = {  # a model that loads, with observation settings a node cannot run
+        'obs_sectors_text': {'n_sectors': 'x'},
+        'obs_zero_distance': {'max_target_distance': 0.0},
+        'obs_nan_range': {'range_max': math.nan},
+        'obs_a_list': [1, 2],
+    }
+    paths = {}
+    for name, change in changes.items():
+        state = copy.deepcopy(good)
+        change(state)
+        paths[name] = folder / f'{name}.pt'
+        torch.save(state, paths[name])
+    for name, obs in node_level.items():
+        state = copy.deepcopy(good)
+        state['metadata']['obs'] = obs
+        paths[name] = folder / f'{name}.pt'
+        torch.save(state, paths[name])
+    return paths, set(changes)
+
+
+def test_crafted_model_files_fall_back_to_pure_pursuit(ros, executor, tmp_path, capfd):
+    """Each malformed but loadable .pt: ModelLoadError from the loader, pure pursuit here."""
+    from rclpy.parameter import Parameter
+
+    from mdp_planner.core.td3 import TD3, ModelLoadError
+    paths, loader_level = crafted_models(tmp_path)
+    for name in loader_level:
+        with pytest.raises(ModelLoadError):
+            TD3.load(str(paths[name]))
+    ctrl = make_controller(executor, sim_time=False)
+    assert ctrl.active == 'td3'
+    for name, path in paths.items():
+        result = ctrl.set_parameters([Parameter('model_path', value=str(path))])[0]
+        assert result.successful and ctrl.active == 'pure_pursuit', name
+        assert ctrl.model is None
+        assert 'falling back to pure pursuit' in capfd.readouterr().err, name
+        ctrl.set_parameters([Parameter('model_path', value='')])
+        assert ctrl.active == 'td3', 'the shipped model loads again'
+    ctrl.set_parameters([Parameter('model_path', value=str(paths['obs_nan_range']))])
+    probe = Probe(executor)
+    probe.send_route([[0.0, 0.0], [3.0, 0.0]])
+    assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds and probe.cmds[-1].linear.x > 0)
+
+
+NO_TORCH = '''
+import sys
+
+
+class HideTorch:
+    """Make ``import torch`` fail as it does where torch is not installed."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == 'torch' or name.startswith('torch.'):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        return None
+
+
+sys.meta_path.insert(0, HideTorch())
+'''
+
+
+def test_without_torch_it_falls_back_to_pure_pursuit(ros, executor, tmp_path):
+    """Issue 14.8: no torch installed, controller_type td3: a warning, then pure pursuit."""
+    import os
+    import subprocess
+    import sys
+    (tmp_path / 'sitecustomize.py').write_text(NO_TORCH)
+    env = dict(os.environ)
+    env['PYTHONPATH'] = os.pathsep.join(p for p in (str(tmp_path), env.get('PYTHONPATH'))
+                                        if p)
+    check = subprocess.run([sys.executable, '-c', 'import torch'], env=env,
+                           capture_output=True, text=True)
+    assert check.returncode != 0 and 'ModuleNotFoundError' in check.stderr
+    log = tmp_path / 'controller.log'
+    with open(log, 'w') as out:
+        proc = subprocess.Popen([sys.executable, '-m', 'mdp_planner.nodes.controller_node',
+                                 '--ros-args', '-p', 'controller_type:=td3'],
+                                env=env, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        probe = Probe(executor)
+        assert spin_until(executor, lambda: probe.route_pub.get_subscription_count() > 0,
+                          timeout=30.0), log.read_text()
+        probe.send_route([[0.0, 0.0], [3.0, 0.0]])
+        moving = feed(probe, ORIGIN, timeout=15.0,
+                      until=lambda: probe.cmds and probe.cmds[-1].linear.x > 0)
+        assert proc.poll() is None, log.read_text()
+        assert moving, log.read_text()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10.0)
+    text = log.read_text()
+    assert 'torch' in text and 'falling back to pure pursuit' in text, text
+    assert all_finite_within(probe.cmds)

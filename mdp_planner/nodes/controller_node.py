@@ -5,8 +5,9 @@ at ``control_rate`` Hz it steers to the point ``lookahead`` ahead on the path, b
 actor on :mod:`mdp_planner.core.observation` (the contract it was trained on) or by pure
 pursuit (also the fallback when no model loads), and publishes ``cmd_vel``. A scan
 reading within ``safety_distance`` of the direction of travel turns forward motion into
-a slow back-off toward the path; it stops at the goal, on an empty path and on silent or
-non-finite odometry.
+a slow back-off toward the path; it stops at the goal, on an empty path, on silent or
+non-finite odometry and on a silent lidar. Malformed messages are dropped with a reason, and
+what it publishes is finite and within the speed limits whatever came in.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from mdp_planner.nodes.conversions import msg_to_points, pose_xy_yaw
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
 from mdp_planner.nodes.spin import spin_node
+from mdp_planner.nodes.validation import DropLog, check_laser_scan, check_odometry, check_path
 
 if TYPE_CHECKING:
     from mdp_planner.core.td3 import TD3
@@ -76,8 +78,8 @@ class ControllerNode(Node):
                   low=0.5, high=200.0),
             Param('odom_timeout', 0.5, 'Stop when no odometry came for this long [s]',
                   low=0.01, high=60.0),
-            Param('scan_timeout', 1.0, 'TD3 stops when no scan came for this long [s]',
-                  low=0.01, high=60.0),
+            Param('scan_timeout', 1.0, 'Stop when no valid scan came for this long [s] '
+                  '(every controller: the safety stop needs the scan)', low=0.01, high=60.0),
         ], on_change=self._on_params_changed)
         self.model: Optional[TD3] = None
         self.obs_config = ObservationConfig()
@@ -96,6 +98,7 @@ class ControllerNode(Node):
         self._tracker: Optional[PathTracker] = None
         self._pursuit = self._make_pursuit()
         self._stopped = True  # the last published command was zero (or none yet)
+        self.drops = DropLog(self.get_logger())
         self._arrived = False
         self._careful_until = 0.0  # path arc length [m] up to which recovery tracking holds
         self.last_step_s = 0.0  # wall time of the last control step [s]
@@ -126,16 +129,30 @@ class ControllerNode(Node):
             self.get_logger().info('controller: pure pursuit')
             return
         # torch is imported here, not at the top: a pure-pursuit stack starts ~2 s sooner
-        # and ~200 MB lighter without it.
-        from mdp_planner.core.td3 import TD3, ModelLoadError
+        # and ~200 MB lighter without it, and runs where torch is not installed.
+        try:
+            from mdp_planner.core.td3 import TD3, ModelLoadError
+        except ImportError as exc:
+            self.get_logger().warning(f'the TD3 controller needs torch ({exc}); falling back '
+                                      'to pure pursuit')
+            return
         path = self.params['model_path'].strip() or str(package_paths.shipped_model())
         try:
             model = TD3.load(path)
         except ModelLoadError as exc:
             self.get_logger().warning(f'{exc}; falling back to pure pursuit')
             return
+        except Exception as exc:  # the loader's bug must not take the node down with it
+            self.get_logger().error(f'{path}: unexpected {type(exc).__name__} loading the '
+                                    f'model: {exc}; falling back to pure pursuit')
+            return
         # The model file says how it was trained; older files fall back to the defaults.
-        config = ObservationConfig.from_dict(getattr(model, 'metadata', {}).get('obs'))
+        try:
+            config = ObservationConfig.from_dict(model.metadata.get('obs'))
+        except (TypeError, ValueError) as exc:
+            self.get_logger().warning(f'{path}: unusable observation settings in the model '
+                                      f'metadata ({exc}); falling back to pure pursuit')
+            return
         expected = config.size
         if model.obs_dim != expected or model.act_dim != 2:
             self.get_logger().warning(
@@ -163,15 +180,12 @@ class ControllerNode(Node):
         return self.get_clock().now().nanoseconds * 1e-9
 
     def _set_path(self, msg: Path, source: str):
-        frame = msg.header.frame_id
-        if frame and self._odom_frame and frame != self._odom_frame:
-            self.get_logger().error(f'ignoring a {source} in frame "{frame}": odometry is in '
-                                    f'"{self._odom_frame}"')
+        # The path must be in odometry's frame (the first odometry names it).
+        reason = check_path(msg, self._odom_frame or None)
+        if reason is not None:
+            self.drops.drop(source, reason)
             return
         points = msg_to_points(msg)
-        if len(points) and not np.all(np.isfinite(points)):
-            self.get_logger().error(f'ignoring a {source} with non-finite points')
-            return
         self._arrived = False
         if len(points) == 0:
             self._tracker = None
@@ -195,20 +209,25 @@ class ControllerNode(Node):
             self._set_path(msg, 'plan')
 
     def odom_callback(self, msg: Odometry):
-        x, y, yaw = pose_xy_yaw(msg.pose.pose)
-        v, omega = msg.twist.twist.linear.x, msg.twist.twist.angular.z
-        if not all(math.isfinite(a) for a in (x, y, yaw, v, omega)):
-            self.get_logger().error('non-finite odometry: stopping',
-                                    throttle_duration_sec=1.0)
+        reason = check_odometry(msg)
+        if reason is not None:
+            self.drops.drop('odom', f'{reason}; stopping')
             self._pose, self._odom_time = None, None
             self._stop()
             return
+        x, y, yaw = pose_xy_yaw(msg.pose.pose)
+        v, omega = msg.twist.twist.linear.x, msg.twist.twist.angular.z
         self._pose, self._vel = (x, y, yaw), (v, omega)
         self._odom_time = self._now()
         self._odom_wall = time.monotonic()
         self._odom_frame = msg.header.frame_id
 
     def scan_callback(self, msg: LaserScan):
+        reason = check_laser_scan(msg)
+        if reason is not None:
+            # The last good scan stays until scan_timeout says it is too old.
+            self.drops.drop('scan', reason)
+            return
         self._scan = msg
         self._scan_time = self._now()
 
@@ -220,8 +239,16 @@ class ControllerNode(Node):
             self._stopped = True
 
     def _publish(self, v: float, omega: float):
+        """Publish ``(v [m/s], omega [rad/s])`` clamped to the limits; stop if not finite."""
+        v, omega = float(v), float(omega)
+        if not (math.isfinite(v) and math.isfinite(omega)):
+            self.get_logger().error(f'non-finite command (v {v}, omega {omega}): stopping',
+                                    throttle_duration_sec=5.0)
+            return self._stop()
+        p = self.params
         msg = Twist()
-        msg.linear.x, msg.angular.z = float(v), float(omega)
+        msg.linear.x = min(max(v, -p['max_linear_speed']), p['max_linear_speed'])
+        msg.angular.z = min(max(omega, -p['max_angular_speed']), p['max_angular_speed'])
         self.cmd_pub.publish(msg)
         self._stopped = False
 
@@ -320,7 +347,18 @@ class ControllerNode(Node):
             self._stop()
 
     def timer_callback(self):
+        """One control step; a step that fails stops the robot, and the node runs on."""
         t0 = time.perf_counter()
+        try:
+            self._control_step()
+        except Exception as exc:  # raised out of a timer, it would end the node
+            self.get_logger().error(f'control step failed: {type(exc).__name__}: {exc}; '
+                                    'stopping', throttle_duration_sec=5.0)
+            self._stop()
+            return
+        self.last_step_s = time.perf_counter() - t0
+
+    def _control_step(self):
         now = self._now()
         if self._tracker is None or self._arrived:
             return self._stop()
@@ -336,12 +374,13 @@ class ControllerNode(Node):
             self.get_logger().info('goal reached')
             return self._stop()
         p = self.params
+        if self._scan is None or now - self._scan_time > p['scan_timeout']:
+            # Without a scan neither the safety stop nor TD3 can see: a dead lidar stops.
+            if not self._stopped:
+                self.get_logger().warning('no recent scan: stopping')
+            return self._stop()
         careful = self._tracker.progress < self._careful_until
         if self.active == 'td3' and not careful:
-            if self._scan is None or now - self._scan_time > p['scan_timeout']:
-                if not self._stopped:
-                    self.get_logger().warning('no recent scan for the TD3 controller: stopping')
-                return self._stop()
             target = self._tracker.lookahead_point(pose[:2], p['lookahead'])
             v, omega = self._td3_command(to_robot_frame(target, pose))
         else:
@@ -352,10 +391,7 @@ class ControllerNode(Node):
             self.get_logger().warning('obstacle within safety_distance ahead: no forward '
                                       'motion, backing off', throttle_duration_sec=2.0)
             v, omega = self._recovery_command(pose)
-        v = min(max(v, -p['max_linear_speed']), p['max_linear_speed'])
-        omega = min(max(omega, -p['max_angular_speed']), p['max_angular_speed'])
         self._publish(v, omega)
-        self.last_step_s = time.perf_counter() - t0
 
 
 def main(args=None):
