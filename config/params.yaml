@@ -83,7 +83,7 @@
     recovery_distance: 1.0   # [m] ... for this much of the path
     control_rate: 10.0       # [Hz] cmd_vel rate (node clock: sim time with use_sim_time)
     odom_timeout: 0.5        # [s] stop when odometry goes silent
-    scan_timeout: 1.0        # [s] the TD3 controller stops when scans go silent
+    scan_timeout: 1.0        # [s] forward motion stops when scans go silent (every controller)
 
 /**/sim_node:
   ros__parameters:
