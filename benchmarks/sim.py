@@ -16,7 +16,9 @@ Three parts, in one run so that the ratios compare like with like on a busy mach
 ``node``   sim_node itself on warehouse, ``real_time_factor`` 0 and no cap, clock at 50 Hz
            (config/params.yaml), cmd_vel fed at 50 Hz wall: sim s per wall s over a few
            wall seconds, per engine, with no subscribers and with a node in the same
-           process counting odom and scan (received per wall second).
+           process counting odom and scan (received per wall second); and pybullet with
+           that listener and 3 walkers pacing 1-3 m from the robot, in its lidar's view
+           (targets: RTF >= 30 without walkers, >= 15 with 3).
 ``env``    LocalNavEnv (24 sectors, 360 beams, difficulty ``mixed``) steps per second with
            resets included (target >= 3,000 single process): random actions and a
            go-to-target proportional controller (longer episodes), the planar engine and the
@@ -24,7 +26,8 @@ Three parts, in one run so that the ratios compare like with like on a busy mach
            processes (steps of all envs per second).
 
 ``--quick``: 10 s of sim per map and engine, 2 s per sim_node run, 3,000 env steps.
-Results go to ``benchmarks/results/sim.json`` (``sim_quick.json`` with ``--quick``).
+Results go to ``benchmarks/results/sim.json`` (``sim_quick.json`` with ``--quick``;
+``--part node`` runs that part alone into ``sim_node.json``).
 """
 
 from __future__ import annotations
@@ -60,6 +63,8 @@ PHYSICS_DT = 0.01  # [s] 100 Hz, sim_node's default
 CONTROL_DT = 0.02  # [s] 50 Hz
 SCAN_EVERY = 5  # control periods per scan: 10 Hz
 SEED = 0
+NODE_WALKERS = 3  # walkers of the node part's walker row
+WALKER_SPEED = 1.0  # [m/s]
 
 
 def start_poses(grid, n, rng):
@@ -68,6 +73,31 @@ def start_poses(grid, n, rng):
     pick = cells[rng.integers(len(cells), size=n)]
     xy = grid.cell_to_world(pick[:, ::-1])
     return [(x, y, rng.uniform(-math.pi, math.pi)) for x, y in xy]
+
+
+def walker_segments(grid, start, n, rng):
+    """``n`` seeded walkers ``[x0, y0, x1, y1, speed]``: free segments 1-3 m from ``start``.
+
+    Both ends and the line between keep 0.4 m from obstacles, and the whole segment keeps
+    1 m from the start, so walkers pass through the lidar's view without waiting for the
+    robot circling there.
+    """
+    clear = grid.clearance()
+    cells = np.argwhere(clear >= 0.4)
+    xy = grid.cell_to_world(cells[:, ::-1])
+    d = np.hypot(xy[:, 0] - start[0], xy[:, 1] - start[1])
+    xy = xy[(d >= 1.0) & (d <= 3.0)]
+    out = []
+    while len(out) < n:
+        a, b = xy[rng.integers(len(xy), size=2)]
+        if not 1.0 <= np.hypot(*(b - a)) <= 3.0:
+            continue
+        line = a + np.linspace(0.0, 1.0, 60)[:, None] * (b - a)
+        col, row = grid.world_to_cell(line).T
+        near = np.hypot(line[:, 0] - start[0], line[:, 1] - start[1]).min()
+        if clear[row, col].min() >= 0.4 and near >= 1.0:
+            out.append([*a, *b, WALKER_SPEED])
+    return out
 
 
 def run_world(grid, engine, sim_seconds, bar):
@@ -112,11 +142,12 @@ def run_world(grid, engine, sim_seconds, bar):
     return out
 
 
-def run_node(engine, wall_seconds, listen=True):
+def run_node(engine, wall_seconds, listen=True, walkers=0):
     """sim_node's achieved real-time factor on NODE_MAP, as fast as possible, uncapped.
 
     With ``listen`` a node in the same process subscribes odom and scan (its callbacks
     share the interpreter with the simulation thread); without, nothing subscribes.
+    ``walkers`` pace near the robot (:func:`walker_segments`).
     """
     os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -131,7 +162,9 @@ def run_node(engine, wall_seconds, listen=True):
     from mdp_planner.nodes.sim_node import SimNode
 
     grid = OccupancyGrid.from_yaml(str(MAPS / f'{NODE_MAP}.yaml'))
-    start = start_poses(grid, 1, np.random.default_rng(SEED))[0]
+    rng = np.random.default_rng(SEED)
+    start = start_poses(grid, 1, rng)[0]
+    segments = walker_segments(grid, start, walkers, rng)
     rclpy.init()
     try:
         node = SimNode(parameter_overrides=[
@@ -139,7 +172,9 @@ def run_node(engine, wall_seconds, listen=True):
             Parameter('real_time_factor', value=0.0), Parameter('max_real_time_factor', value=0.0),
             Parameter('clock_rate', value=50.0), Parameter('engine', value=engine),
             Parameter('start_pose', value=[float(v) for v in start]),
-            Parameter('cmd_timeout', value=3600.0)])  # commands come at 50 Hz wall, not sim
+            Parameter('cmd_timeout', value=3600.0)]  # commands come at 50 Hz wall, not sim
+            + ([Parameter('walkers', value=[float(v) for w in segments for v in w])]
+               if segments else []))
         listener = rclpy.create_node('sim_bench_listener')
         counts = {'odom': 0, 'scan': 0}
 
@@ -171,8 +206,9 @@ def run_node(engine, wall_seconds, listen=True):
             executor.spin_once(timeout_sec=0.005)
         wall = time.monotonic() - wall0
         sim = node.sim_time - sim0
-        out = dict(engine=engine, map=NODE_MAP, listener=listen, wall_s=wall, sim_s=sim,
-                   rtf=sim / wall,
+        out = dict(engine=engine, map=NODE_MAP, listener=listen, walkers=walkers,
+                   walkers_waiting=int(node.world.walkers_waiting.sum()),
+                   wall_s=wall, sim_s=sim, rtf=sim / wall,
                    odom_received_per_s=counts['odom'] / wall,
                    scans_received_per_s=counts['scan'] / wall,
                    collisions=node.world.collisions)
@@ -229,7 +265,17 @@ def run_vector(steps, n_envs=2):
 
 
 def print_tables(res):
-    """The tables of the README."""
+    """The tables of the README (of the parts that ran)."""
+    if res['maps']:
+        print_world_tables(res)
+    if res['node']:
+        print_node_table(res)
+    if res['env']:
+        print_env_table(res)
+
+
+def print_world_tables(res):
+    """Static geometry and the World loop, per map and engine."""
     print('Static geometry (blocked = occupied + unknown + map edge + sealed pockets)')
     print(f"{'map':<12}{'cells':>9}{'occupied':>9}{'blocked':>9}{'planar boxes':>14}"
           f"{'pybullet bodies':>17}{'walls':>7}{'triangles':>10}{'mesh s':>7}")
@@ -252,15 +298,25 @@ def print_tables(res):
                   f"{r['rtf']:>7.0f}{r['physics_steps_per_s']:>9.0f}{r['scans_per_s']:>9.0f}"
                   f"{r['rtf'] / base:>14.1f}x")
     print()
+
+
+def print_node_table(res):
+    """sim_node's uncapped real-time factor."""
     print(f"sim_node on {res['node'][0]['map']}, real_time_factor 0 (uncapped), odom 50 Hz, "
           'scan 10 Hz, clock 50 Hz (sim)')
-    print(f"{'engine':<10}{'subscribers':<26}{'RTF':>6}{'odom/s':>8}{'scans/s':>9}{'wall s':>8}")
+    print(f"{'engine':<10}{'subscribers':<26}{'walkers':>8}{'RTF':>6}{'odom/s':>8}"
+          f"{'scans/s':>9}{'wall s':>8}")
     for r in res['node']:
         who = 'odom + scan, same process' if r['listener'] else 'none'
         got = (f"{r['odom_received_per_s']:>8.0f}{r['scans_received_per_s']:>9.0f}"
                if r['listener'] else f"{'-':>8}{'-':>9}")
-        print(f"{r['engine']:<10}{who:<26}{r['rtf']:>6.0f}{got}{r['wall_s']:>8.1f}")
+        print(f"{r['engine']:<10}{who:<26}{r.get('walkers', 0):>8}{r['rtf']:>6.0f}{got}"
+              f"{r['wall_s']:>8.1f}")
     print()
+
+
+def print_env_table(res):
+    """Steps per second of LocalNavEnv."""
     print('LocalNavEnv (24 sectors, 360 beams, mixed scenes), steps/s with resets')
     print(f"{'setting':<34}{'steps/s':>9}{'episodes':>9}{'success':>8}{'vs bullet':>10}")
     base = {r['policy']: r['steps_per_s'] for r in res['env'] if r['engine'] == 'bullet'}
@@ -273,18 +329,22 @@ def print_tables(res):
 
 
 def main():
-    """Run both parts and print their tables."""
+    """Run the parts and print their tables."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--quick', action='store_true', help='a small configuration (a minute)')
+    p.add_argument('--part', choices=('all', 'world', 'node', 'env'), default='all',
+                   help='run one part alone (its results go to sim_<part>.json)')
     args = p.parse_args()
+    parts = {'world', 'node', 'env'} if args.part == 'all' else {args.part}
     sim_seconds = 10.0 if args.quick else 60.0
     node_seconds = 2.0 if args.quick else 5.0
     env_steps = 3000 if args.quick else 20000
     res = dict(quick=args.quick, machine=platform.platform(), python=platform.python_version(),
                maps=[], node=[], env=[])
-    total = len(MAP_NAMES) * len(ENGINES) * 5 + 4 + 5
+    total = (len(MAP_NAMES) * len(ENGINES) * 5 * ('world' in parts) + 5 * ('node' in parts)
+             + 5 * ('env' in parts))
     with tqdm(total=total, file=sys.stderr) as bar:
-        for name in MAP_NAMES:
+        for name in MAP_NAMES if 'world' in parts else []:
             grid = OccupancyGrid.from_yaml(str(MAPS / f'{name}.yaml'))
             t0 = time.perf_counter()
             boxes = grid_boxes(grid, seal_radius=ROBOT_RADIUS)  # what World builds
@@ -303,22 +363,26 @@ def main():
                 entry['runs'].append(run_world(grid, engine, sim_seconds, bar))
             entry['bullet_bodies'] = entry['runs'][0]['static_bodies']
             res['maps'].append(entry)
-        for listen in (False, True):
-            for engine in ('planar', 'bullet'):
-                bar.set_description(f'sim_node {engine}')
-                res['node'].append(run_node(engine, node_seconds, listen))
-                bar.update(1)
-        for engine in ('bullet', 'planar'):  # LocalNavEnv builds its own worlds
+        node_runs = [(engine, listen, 0) for listen in (False, True)
+                     for engine in ('planar', 'bullet')] + [('bullet', True, NODE_WALKERS)]
+        for engine, listen, walkers in node_runs if 'node' in parts else []:
+            bar.set_description(f'sim_node {engine}, {walkers} walkers')
+            res['node'].append(run_node(engine, node_seconds, listen, walkers))
+            bar.update(1)
+        # LocalNavEnv builds its own worlds.
+        for engine in ('bullet', 'planar') if 'env' in parts else []:
             for policy in ('random', 'go_to_target'):
                 bar.set_description(f'env {engine} {policy}')
                 steps = env_steps if engine == 'planar' else env_steps // 4
                 res['env'].append(run_env(engine, policy, steps))
                 bar.update(1)
-        bar.set_description('vector env')
-        res['vector'] = run_vector(env_steps)
-        bar.update(1)
+        if 'env' in parts:
+            bar.set_description('vector env')
+            res['vector'] = run_vector(env_steps)
+            bar.update(1)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    out = RESULTS / ('sim_quick.json' if args.quick else 'sim.json')
+    name = 'sim' if args.part == 'all' else f'sim_{args.part}'
+    out = RESULTS / (f'{name}_quick.json' if args.quick else f'{name}.json')
     out.write_text(json.dumps(res, indent=1))
     print_tables(res)
     print(f'\nwritten {out.relative_to(ROOT)}')

@@ -66,43 +66,58 @@ class Walkers:
     def __init__(self, specs, radius: float = WALKER_RADIUS, travelled=None):
         self.specs = as_walkers(specs)
         self.radius = float(radius)
-        self._a = self.specs[:, 0:2]
-        self._ab = self.specs[:, 2:4] - self._a
-        self.length = np.hypot(self._ab[:, 0], self._ab[:, 1])
-        self._period = 2.0 * self.length
-        self._moves = self.length > 0.0  # a walker on a point stands
-        self._safe = np.where(self._moves, self.length, 1.0)
-        self.travelled = np.zeros(len(self.specs))
-        if travelled is not None:
-            self.travelled = self._wrap(np.asarray(travelled, np.float64).reshape(len(self)))
-        self.waiting = np.zeros(len(self.specs), dtype=bool)  # held still in the last step
-        self.xy = self.positions(self.travelled)
+        # Plain floats: a handful of walkers step faster in Python than through numpy
+        # (this runs every physics step). Per walker: x0, y0, dx, dy, length [m], speed.
+        self._paths = [(x0, y0, x1 - x0, y1 - y0, math.hypot(x1 - x0, y1 - y0), v)
+                       for x0, y0, x1, y1, v in self.specs.tolist()]
+        start = (np.zeros(len(self)) if travelled is None
+                 else np.asarray(travelled, np.float64).reshape(len(self)))
+        self._s = [s % (2.0 * p[4]) if p[4] > 0.0 else 0.0
+                   for s, p in zip(start.tolist(), self._paths)]
+        self._xy = [self._at(p, s) for p, s in zip(self._paths, self._s)]
+        self._waiting = [False] * len(self)
 
     def __len__(self) -> int:
         return len(self.specs)
 
-    def _wrap(self, s):
-        return np.where(self._moves, np.mod(s, np.where(self._moves, self._period, 1.0)), 0.0)
+    @staticmethod
+    def _at(path, s: float):
+        x0, y0, dx, dy, length, _ = path
+        if length == 0.0:
+            return x0, y0  # a walker given on a point stands there
+        f = (s if s <= length else 2.0 * length - s) / length
+        return x0 + dx * f, y0 + dy * f
 
-    def positions(self, travelled) -> np.ndarray:
-        """Positions (N, 2) [m] after walking ``travelled`` (N,) [m] from the first points."""
-        u = self._wrap(travelled)
-        along = np.where(u <= self.length, u, self._period - u) / self._safe
-        return self._a + self._ab * along[:, None]
+    @property
+    def xy(self) -> np.ndarray:
+        """Current positions (N, 2) [m], map frame."""
+        return np.array(self._xy, dtype=np.float64).reshape(-1, 2)
+
+    @property
+    def travelled(self) -> np.ndarray:
+        """Distance (N,) [m] each has walked along its back-and-forth path, wrapped."""
+        return np.array(self._s, dtype=np.float64)
+
+    @property
+    def waiting(self) -> np.ndarray:
+        """(N,) bool: held still in the last step, the robot in its way."""
+        return np.array(self._waiting, dtype=bool)
 
     @property
     def poses(self) -> np.ndarray:
         """Current x, y [m] and heading of the walk [rad] (N, 3), map frame."""
-        back = self.travelled > self.length
-        heading = np.arctan2(self._ab[:, 1], self._ab[:, 0]) + np.where(back, math.pi, 0.0)
-        return np.column_stack([self.xy, np.arctan2(np.sin(heading), np.cos(heading))])
+        out = np.zeros((len(self), 3))
+        for i, ((x, y), (_, _, dx, dy, length, _), s) in enumerate(
+                zip(self._xy, self._paths, self._s)):
+            heading = math.atan2(dy, dx) + (math.pi if s > length else 0.0)
+            out[i] = x, y, math.atan2(math.sin(heading), math.cos(heading))
+        return out
 
     def clearance(self, x: float, y: float, radius: float) -> float:
         """Distance [m] from a circle of ``radius`` at (x, y) to the nearest walker (inf: none)."""
-        if not len(self):
+        if not self._xy:
             return math.inf
-        d = np.hypot(self.xy[:, 0] - x, self.xy[:, 1] - y)
-        return float(d.min()) - self.radius - radius
+        return min(math.hypot(wx - x, wy - y) for wx, wy in self._xy) - self.radius - radius
 
     def step(self, dt: float, x: float, y: float, robot_radius: float) -> float:
         """Walk ``dt`` [s] unless the robot (a circle at (x, y)) is in the way.
@@ -111,14 +126,22 @@ class Walkers:
         robot's surface and nearer to it than now (walking away is always allowed).
         Returns the largest distance [m] a walker moved.
         """
-        nxt = self._wrap(self.travelled + self.specs[:, 4] * dt)
-        xy = self.positions(nxt)
         reach = self.radius + robot_radius + WAIT_MARGIN
-        d_now = np.hypot(self.xy[:, 0] - x, self.xy[:, 1] - y)
-        d_next = np.hypot(xy[:, 0] - x, xy[:, 1] - y)
-        self.waiting = (d_next < reach) & (d_next < d_now)
-        go = ~self.waiting
-        self.travelled = np.where(go, nxt, self.travelled)
-        moved = np.hypot(*(xy - self.xy)[go].T)
-        self.xy = np.where(go[:, None], xy, self.xy)
-        return float(moved.max()) if len(moved) else 0.0
+        moved = 0.0
+        for i, path in enumerate(self._paths):
+            length = path[4]
+            if length == 0.0:
+                continue
+            s = self._s[i] + path[5] * dt
+            if s >= 2.0 * length:
+                s %= 2.0 * length
+            nx, ny = self._at(path, s)
+            px, py = self._xy[i]
+            d_next = math.hypot(nx - x, ny - y)
+            wait = d_next < reach and d_next < math.hypot(px - x, py - y)
+            self._waiting[i] = wait
+            if not wait:
+                self._s[i] = s
+                self._xy[i] = nx, ny
+                moved = max(moved, math.hypot(nx - px, ny - py))
+        return moved

@@ -76,6 +76,7 @@ class World:
         self._next_blocker = 0
         self._rng = np.random.default_rng(seed)
         self._walkers = None  # None without walkers: their per-step work is skipped
+        self._walkers_moved = False  # the engine has not got their latest positions yet
         self.static_boxes = np.zeros((0, 5))
         self.set_map(grid, boxes)
         self.reset((0.0, 0.0, 0.0))
@@ -201,6 +202,7 @@ class World:
         walkers = Walkers(walkers, WALKER_RADIUS, travelled)
         self._walkers = walkers if len(walkers) else None
         self._engine.set_walkers(walkers.xy, walkers.radius)
+        self._walkers_moved = False
         self._clearance = None
 
     @property
@@ -216,18 +218,23 @@ class World:
     @property
     def walker_travelled(self) -> np.ndarray:
         """Distance (N,) [m] each walker has walked along its back-and-forth path (wrapped)."""
-        return np.zeros(0) if self._walkers is None else self._walkers.travelled.copy()
+        return np.zeros(0) if self._walkers is None else self._walkers.travelled
 
     @property
     def walkers_waiting(self) -> np.ndarray:
         """(N,) bool: the walker held still in the last step, the robot in its way."""
-        return np.zeros(0, bool) if self._walkers is None else self._walkers.waiting.copy()
+        return np.zeros(0, bool) if self._walkers is None else self._walkers.waiting
 
     def _step_walkers(self, dt: float):
-        walkers = self._walkers
-        if walkers.step(dt, self.x, self.y, self.robot.radius) > 0.0:
-            self._engine.set_walkers(walkers.xy, walkers.radius)
+        if self._walkers.step(dt, self.x, self.y, self.robot.radius) > 0.0:
+            self._walkers_moved = True
             self._clearance = None
+
+    def _sync_walkers(self):
+        # The engine gets the walkers' positions only when it is asked something: most
+        # steps are decided by the conservative bound and the walkers' exact distance.
+        self._engine.set_walkers(self._walkers.xy, self._walkers.radius)
+        self._walkers_moved = False
 
     # ------------------------------------------------------------------ motion
     @property
@@ -246,6 +253,8 @@ class World:
         The bullet engine reports at most its query distance (``BulletEngine.QUERY``).
         """
         if self._clearance is None:
+            if self._walkers_moved:
+                self._sync_walkers()
             self._clearance = self._bound = self._engine.signed_distance(self.x, self.y)
         return self._clearance
 
@@ -309,6 +318,8 @@ class World:
             self.blocked = False
             self.touching &= bound - travel <= CONTACT_RELEASE
             return False
+        if self._walkers_moved:
+            self._sync_walkers()
         after = self._engine.signed_distance(x, y)
         before = self.clearance() if after < -CONTACT_TOLERANCE else after
         if self._allowed(after, before):
@@ -353,6 +364,8 @@ class World:
         ``[range_min, range_max]``.
         """
         lidar = self.lidar
+        if self._walkers_moved:
+            self._sync_walkers()
         r = self._engine.cast(self.x, self.y, lidar.angle_min + self.yaw,
                               lidar.angle_increment, lidar.beams, self._full_circle)
         if lidar.noise_std > 0.0:
