@@ -239,7 +239,7 @@ def test_bad_goals_give_empty_plans_and_nodes_keep_running(executor, tmp_path):
 def test_planner_restart_recovers_from_latched_topics(executor, tmp_path):
     watcher = PlanWatcher(executor)
     overrides = {'use_sim_time': True}
-    planner_cmd = node_command('planner_node', str(PARAMS), overrides)
+    planner_cmd = node_command('planner_node', str(PARAMS), overrides, directory=tmp_path)
     others = [n for n in NODES if n != 'planner_node']
     record_path = tmp_path / 'run.json'
     stack = subprocess.Popen(STACK + ['--nodes', *others, '--goal', '1.9', '0.5', '0',
@@ -276,7 +276,8 @@ def test_controller_stops_when_odometry_goes_silent(executor, tmp_path):
     watcher = PlanWatcher(executor)
     others = [n for n in NODES if n != 'sim_node']
     sim = subprocess.Popen(node_command('sim_node', str(PARAMS), {'yaml_filename': str(
-        DEFAULT_MAP), 'start_pose': [-2.0, -0.5, 0.0]}), start_new_session=True,
+        DEFAULT_MAP), 'start_pose': [-2.0, -0.5, 0.0]}, directory=tmp_path),
+        start_new_session=True,
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     stack = subprocess.Popen(STACK + ['--nodes', *others, '--goal', '1.9', '0.5', '0',
                                       '--timeout', '60'],

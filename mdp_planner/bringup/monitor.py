@@ -5,6 +5,7 @@ robot's odometry are there, publishes ``goal_pose``, optionally places blockers 
 first plan (``blockers``, geometry_msgs/PoseArray, read by sim_node), and records every
 plan, route and pose (sim time), and the walkers' poses (``walker_poses``), into a
 :class:`~mdp_planner.tools.record.RunRecord`.
+
 An empty plan after the goal means the planner rejected it: the run ends at once, with the
 reason the planner logged (its last error on ``/rosout``, which is global like ``/clock``).
 """
