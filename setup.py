@@ -24,6 +24,7 @@ EXECUTABLES = {
     'decision_node': 'mdp_planner.nodes.decision_node:main',
     'controller_node': 'mdp_planner.nodes.controller_node:main',
     'sim_node': 'mdp_planner.nodes.sim_node:main',
+    'navigator_node': 'mdp_planner.nodes.navigator_node:main',
     'stack': 'mdp_planner.bringup:main',
     'train': 'mdp_planner.tools.train:main',
     'render': 'mdp_planner.tools.render:main',

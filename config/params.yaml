@@ -85,6 +85,21 @@
     odom_timeout: 0.5        # [s] stop when odometry goes silent
     scan_timeout: 1.0        # [s] forward motion stops when scans go silent (every controller)
 
+/**/navigator_node:
+  ros__parameters:
+    goal_tolerance: 0.25     # [m] succeeded: at rest this close to the plan's end
+    stopped_speed: 0.02      # [m/s, rad/s] at rest below both
+    progress_timeout: 30.0   # [s] abort when the robot has not moved progress_radius this long
+    progress_radius: 0.5     # [m] (Nav2 SimpleProgressChecker: 0.5 m in 10 s)
+    plan_match_distance: 0.5 # [m] a plan ending further from the goal is not its answer
+    reason_wait: 1.0         # [s] wait for the planner's logged reason after an empty plan
+    stop_timeout: 5.0        # [s] after a cancel, the longest wait for rest (route stopped)
+    nominal_speed: 0.22      # [m/s] ETA speed while the robot stands
+    speed_window: 5.0        # [s] ETA: mean speed over this
+    abort_on_collision: true # a new sim contact aborts the goal (blocked)
+    feedback_rate: 5.0       # [Hz wall]
+    planner_node_name: planner_node
+
 /**/sim_node:
   ros__parameters:
     yaml_filename: ""        # empty: the world is map_node's "map" topic

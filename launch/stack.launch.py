@@ -56,5 +56,7 @@ def generate_launch_description():
              namespace=namespace, output='screen', parameters=[params, sim_time]),
         Node(package='mdp_planner', executable='controller_node', name='controller_node',
              namespace=namespace, output='screen', parameters=[params, sim_time]),
+        Node(package='mdp_planner', executable='navigator_node', name='navigator_node',
+             namespace=namespace, output='screen', parameters=[params, sim_time]),
     ]
     return LaunchDescription(args + nodes)

@@ -33,6 +33,8 @@ NODES = {
     'planner_node': ('mdp_planner.nodes.planner_node', 'PlannerNode'),
     'decision_node': ('mdp_planner.nodes.decision_node', 'DecisionNode'),
     'controller_node': ('mdp_planner.nodes.controller_node', 'ControllerNode'),
+    # Serves navigate_to_pose; without nav2_msgs it logs why and idles.
+    'navigator_node': ('mdp_planner.nodes.navigator_node', 'NavigatorNode'),
 }
 
 DEFAULT_GOAL = (1.9, 0.5, 0.0)   # [m, m, rad] on the embedded TurtleBot3 sandbox map
