@@ -19,6 +19,9 @@
 
 /**/map_node:
   ros__parameters:
+    # map_source (file; or topic: the map from map_topic, from SLAM or map_server, and no
+    # map published), map_topic (map), min_rebuild_period (5 s) are left out on purpose:
+    # a key here outranks `-p map_source:=topic` on the command line.
     yaml_filename: ""        # empty: the embedded default map (config/maps/tb3_sandbox.yaml)
     keepout_filename: ""
     n_samples_by_area: true  # roadmap milestones: 200 x sqrt(free m^2), 300..20000 (sandbox ~740)
