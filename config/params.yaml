@@ -6,7 +6,14 @@
 /**:
   ros__parameters:
     robot_radius: 0.2        # [m] body (0.105 m) plus margin; every node inflates by this
+    # Frames (REP 105: map -> odom -> base_link -> base_scan). odom drifts; the map pose
+    # comes from TF map -> base_link where tf2_ros imports (a ROS 2 distro), else from
+    # pose_topic moved on by odometry (pose_source: auto, tf or topic).
     frame_id: map
+    odom_frame_id: odom
+    base_frame_id: base_link
+    pose_source: auto
+    pose_topic: amcl_pose    # AMCL's topic; sim_node's localisation stand-in publishes it
     # The robot (TurtleBot3 Burger): sim_node simulates it, controller_node keeps to it.
     footprint_radius: 0.105  # [m] body; controller: a reading within it + 2 cm in the front
                              # half is a safety stop
@@ -119,4 +126,9 @@
     engine: planar           # planar (exact numpy geometry) or bullet (pybullet rayTestBatch)
     blocker_size: 0.3        # [m] side of the boxes on the blockers topic
     scan_noise_std: 0.0      # [m]
+    odom_drift_linear: 0.02  # odometry scale error: 2 % of the distance driven ...
+    odom_drift_angular: 0.02 # ... and 0.02 rad per rad turned (signs from seed)
+    localization: true       # stand in for AMCL: amcl_pose and map -> odom from ground truth
+    pose_rate: 5.0           # [Hz sim] amcl_pose and map -> odom
+    transform_tolerance: 0.5 # [s] map -> odom post-dated, as AMCL's (TF lookups at "latest")
     seed: 0

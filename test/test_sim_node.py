@@ -1,4 +1,9 @@
-"""sim_node on sim time: cmd_vel in, odom/scan/clock/collisions out, watchdog, blockers, reset."""
+"""sim_node on sim time: cmd_vel in, odom/scan/clock/collisions out, watchdog, blockers, reset.
+
+Where the robot is comes from ``amcl_pose`` (the sim's localisation stand-in, ground truth
+in the map frame, 5 Hz: read at rest); ``odom`` is in the odom frame (test_frames.py checks
+the frames, TF and drift).
+"""
 
 import math
 import time
@@ -15,7 +20,7 @@ class Probe:
     """The other side of sim_node: publishes commands and blockers, keeps what comes back."""
 
     def __init__(self, ros, executor):
-        from geometry_msgs.msg import PoseArray, Twist
+        from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped, Twist
         from nav_msgs.msg import Odometry
         from rclpy.node import Node
         from rosgraph_msgs.msg import Clock
@@ -23,14 +28,17 @@ class Probe:
         from std_msgs.msg import UInt32
         from std_srvs.srv import Empty
 
-        from mdp_planner.nodes.qos import RELIABLE, SENSOR
+        from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
         self.node = Node('sim_probe')
         executor.add_node(self.node)
         self.executor = executor
         self.odom, self.scans, self.clock, self.collisions = [], [], [], []
+        self.poses = []  # amcl_pose
         self.cmd_pub = self.node.create_publisher(Twist, 'cmd_vel', RELIABLE)
         self.blocker_pub = self.node.create_publisher(PoseArray, 'blockers', RELIABLE)
         self.node.create_subscription(Odometry, 'odom', self.odom.append, RELIABLE)
+        self.node.create_subscription(PoseWithCovarianceStamped, 'amcl_pose', self.poses.append,
+                                      LATCHED)
         self.node.create_subscription(LaserScan, 'scan', self.scans.append, SENSOR)
         self.node.create_subscription(Clock, 'clock', self.clock.append, RELIABLE)
         self.node.create_subscription(UInt32, 'collisions', self.collisions.append, RELIABLE)
@@ -44,7 +52,8 @@ class Probe:
         self.cmd_pub.publish(msg)
 
     def x(self):
-        return self.odom[-1].pose.pose.position.x
+        """The robot's x [m] in the map frame (the latest amcl_pose)."""
+        return self.poses[-1].pose.pose.position.x
 
     def sim_time(self):
         t = self.clock[-1].clock
@@ -86,13 +95,16 @@ def test_drive_clock_watchdog_and_bad_commands(ros, executor, capfd):
     sim = make_sim(executor)
     probe = Probe(ros, executor)
     assert wait_for_subscribers(executor, probe.cmd_pub)
-    assert spin_until(executor, lambda: probe.odom and probe.scans and probe.clock)
+    assert spin_until(executor, lambda: probe.odom and probe.scans and probe.clock
+                      and probe.poses)
     odom, scan = probe.odom[-1], probe.scans[-1]
-    assert odom.header.frame_id == 'map' and odom.child_frame_id == 'base_footprint'
+    assert odom.header.frame_id == 'odom' and odom.child_frame_id == 'base_link'
+    assert probe.poses[-1].header.frame_id == 'map'
     assert scan.header.frame_id == 'base_scan' and len(scan.ranges) == 360
     assert scan.range_min == pytest.approx(0.12) and scan.range_max == pytest.approx(3.5)
     assert scan.angle_increment == pytest.approx(2 * math.pi / 360)
-    assert odom.pose.pose.position.x == pytest.approx(START[0], abs=1e-6)
+    assert odom.pose.pose.position.x == 0.0  # odometry starts at zero, as on a real base
+    assert probe.x() == pytest.approx(START[0], abs=1e-6)
 
     # As fast as possible: sim time runs well ahead of wall time.
     wall0, sim0 = time.monotonic(), probe.sim_time()
@@ -130,7 +142,7 @@ def test_blockers_collisions_and_reset(ros, executor):
     sim = make_sim(executor, blocker_size=0.2)
     probe = Probe(ros, executor)
     assert wait_for_subscribers(executor, probe.blocker_pub)
-    assert spin_until(executor, lambda: probe.scans and probe.collisions)
+    assert spin_until(executor, lambda: probe.scans and probe.collisions and probe.poses)
     ahead = probe.scans[-1].ranges[0]
     assert ahead > 1.2
     msg = PoseArray()
@@ -207,7 +219,7 @@ def test_a_moving_robot_waits_for_a_fresh_command(ros, executor):
     sim = make_sim(executor, max_command_age=0.2, cmd_timeout=1.5, max_real_time_factor=0.0)
     probe = Probe(ros, executor)
     assert wait_for_subscribers(executor, probe.cmd_pub)
-    assert spin_until(executor, lambda: probe.odom and probe.clock)
+    assert spin_until(executor, lambda: probe.odom and probe.clock and probe.poses)
     # Stopped, nothing is waited for: sim time runs ahead as fast as possible.
     sim0 = probe.sim_time()
     spin_until(executor, lambda: False, timeout=0.5)

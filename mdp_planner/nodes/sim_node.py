@@ -5,11 +5,16 @@ Takes ``cmd_vel`` (clamped to the limits, non-finite ignored, stopped after
 (Float64MultiArray: people walking back and forth, ``data`` laid out as the parameter of
 that name, [x0, y0, x1, y1, speed] per walker in ``frame_id``; ``layout`` empty or
 [walkers, 5]; replaces all walkers) and, when ``yaml_filename`` is empty, the latched
-``map``. Publishes ``odom`` (ground truth in ``frame_id``), ``scan`` (+inf = no return,
-REP 117), ``clock``, ``collisions`` and, with each scan, ``walker_poses`` (PoseArray in
-``frame_id``: position and walking direction); the ``reset`` service puts the robot back
-at ``start_pose`` and the walkers at their first points. The physics thread steps at
-``physics_rate``, paced by ``real_time_factor``; every stamp is sim time.
+``map``. Behaves like a real base (REP 105, ``map -> odom -> base_link -> base_scan``):
+``odom`` is wheel odometry in ``odom_frame_id`` (starting at zero, with seeded drift when
+``odom_drift_*`` are set), ``scan`` is in ``scan_frame_id`` (+inf = no return, REP 117),
+``/tf`` carries ``odom -> base_link`` with each odom and ``/tf_static`` ``base_link ->
+base_scan``. With ``localization`` on it also stands in for AMCL: ``amcl_pose`` (ground
+truth in ``frame_id``) and ``map -> odom`` at ``pose_rate``. It also publishes ``clock``,
+``collisions`` and, with each scan, ``walker_poses`` (PoseArray in ``frame_id``); the
+``reset`` service puts the robot back at ``start_pose`` and the walkers at their first
+points. The physics thread steps at ``physics_rate``, paced by ``real_time_factor``;
+every stamp is sim time.
 """
 
 from __future__ import annotations
@@ -20,10 +25,11 @@ import threading
 import time
 
 import numpy as np
-from geometry_msgs.msg import Pose, PoseArray, Twist
+from geometry_msgs.msg import Pose, PoseArray, PoseWithCovarianceStamped, TransformStamped, Twist
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import LaserScan
@@ -33,11 +39,18 @@ from std_srvs.srv import Empty
 from mdp_planner.core.occupancy import MapLoadError, OccupancyGrid
 from mdp_planner.package_paths import DEFAULT_START_POSE
 from mdp_planner.nodes.conversions import msg_to_grid, pose_xy_yaw, yaw_to_quaternion
+from mdp_planner.nodes.localization import compose, inverse
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
 from mdp_planner.nodes.spin import spin_node
 from mdp_planner.sim.walkers import MAX_WALKER_SPEED, check_walkers
 from mdp_planner.sim.world import TWO_PI, LidarConfig, RobotConfig, World
+
+try:  # a distro's, or built at install time (mdp_planner/tools/build_interfaces.py)
+    from tf2_msgs.msg import TFMessage
+except ImportError as exc:
+    TFMessage = None
+    TF2_MSGS_ERROR = str(exc)
 
 #: parameters whose change rebuilds the world (robot pose kept)
 WORLD_PARAMS = {'allow_unknown', 'physics_rate', 'footprint_radius', 'max_linear_speed',
@@ -46,6 +59,13 @@ WORLD_PARAMS = {'allow_unknown', 'physics_rate', 'footprint_radius', 'max_linear
                 'scan_noise_std', 'seed', 'engine'}
 ROBOT = RobotConfig()  # the parameters' defaults (TurtleBot3 Burger)
 MAX_LAG = 0.25  # [s] wall time the loop may fall behind its pace before it stops catching up
+FIX_STD_XY = 0.02   # [m] standard deviation amcl_pose reports (the fix itself is exact)
+FIX_STD_YAW = 0.02  # [rad]
+# tf2_ros's broadcaster profiles: /tf reliable, 100 deep; /tf_static latched.
+TF_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                    durability=DurabilityPolicy.VOLATILE)
+TF_STATIC_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def _check_pose(value):
@@ -57,6 +77,37 @@ def _check_pose(value):
 
 def _stamp(ns: int):
     return Time(nanoseconds=ns).to_msg()
+
+
+def _frame(value):
+    return None if value.strip() else 'must not be empty'
+
+
+class DriftingOdometry:
+    """Wheel odometry of a base whose calibration is slightly off, integrated from zero.
+
+    Each physics step the true motion in the robot frame is scaled by ``1 + k_linear``
+    (translation) and ``1 + k_angular`` (rotation): a wheel radius off by ``linear``
+    (fraction of the distance driven) and a wheel base off by ``angular`` (rad per rad
+    turned), the systematic errors that dominate real odometry. ``seed`` picks the signs.
+    With both zero the odometry is the true motion since start-up, exactly.
+    """
+
+    def __init__(self, linear: float = 0.0, angular: float = 0.0, seed: int = 0,
+                 pose=(0.0, 0.0, 0.0)):
+        signs = np.random.default_rng(seed).choice((-1.0, 1.0), size=2)
+        self.k_linear, self.k_angular = linear * signs[0], angular * signs[1]
+        self.pose = tuple(float(v) for v in pose)  # (x [m], y [m], yaw [rad]) in odom
+
+    def step(self, before, after):
+        """Integrate the true motion from pose ``before`` to ``after`` (map frame)."""
+        dx, dy, dyaw = compose(inverse(before), after)
+        s = 1.0 + self.k_linear
+        self.pose = compose(self.pose, (s * dx, s * dy, (1.0 + self.k_angular) * dyaw))
+
+    def twist(self, v: float, omega: float):
+        """What the encoders report for the true ``(v [m/s], omega [rad/s])``."""
+        return v * (1.0 + self.k_linear), omega * (1.0 + self.k_angular)
 
 
 class SimNode(Node):
@@ -86,12 +137,25 @@ class SimNode(Node):
             Param('yaml_filename', '', 'Nav2 map_server YAML of the world; empty = take the '
                   '"map" topic', check=self._check_map),
             Param('allow_unknown', False, 'Unknown cells are free space (default: walls)'),
-            Param('frame_id', 'map', 'Frame of odom poses (the map frame)',
-                  check=lambda v: None if v.strip() else 'must not be empty'),
-            Param('base_frame_id', 'base_footprint', 'Child frame of odom',
-                  check=lambda v: None if v.strip() else 'must not be empty'),
-            Param('scan_frame_id', 'base_scan', 'Frame of the scans',
-                  check=lambda v: None if v.strip() else 'must not be empty'),
+            Param('frame_id', 'map', 'The map frame: start_pose, blockers, walkers, '
+                  'amcl_pose and the parent of map -> odom', check=_frame),
+            Param('odom_frame_id', 'odom', 'Frame of the odometry (REP 105)', check=_frame),
+            Param('base_frame_id', 'base_link', 'The robot frame: child of odom',
+                  check=_frame),
+            Param('scan_frame_id', 'base_scan', 'Frame of the scans (at the base centre: '
+                  'base_link -> base_scan on /tf_static is the identity)', check=_frame),
+            Param('odom_drift_linear', 0.0, 'Odometry scale error in translation (fraction '
+                  'of the distance driven; sign from seed)', low=0.0, high=0.5),
+            Param('odom_drift_angular', 0.0, 'Odometry scale error in rotation (rad per rad '
+                  'turned; sign from seed)', low=0.0, high=0.5),
+            Param('localization', True, 'Stand in for AMCL: publish amcl_pose and map -> '
+                  'odom from ground truth (off when a real localisation runs)'),
+            Param('pose_rate', 5.0, 'amcl_pose and map -> odom per sim second [Hz] (on odom '
+                  'ticks, so at most odom_rate)', low=0.1, high=1000.0),
+            Param('transform_tolerance', 0.0, 'map -> odom is stamped this far in the future '
+                  "[s], as AMCL's transform_tolerance, so that TF lookups of map -> base_link "
+                  'at the latest odometry need no extrapolation', low=0.0, high=10.0),
+            Param('publish_tf', True, 'Publish /tf and /tf_static (needs tf2_msgs)'),
             Param('start_pose', list(DEFAULT_START_POSE), 'Start pose [x m, y m, yaw rad] '
                   'in the map frame (at start-up and on the reset service)', check=_check_pose),
             Param('real_time_factor', 1.0, 'Sim seconds per wall second; 0 = as fast as '
@@ -135,13 +199,28 @@ class SimNode(Node):
                   f'{MAX_WALKER_SPEED:g}] m/s); each is an upright cylinder of radius 0.25 m '
                   'that starts at its first point and waits while the robot is in its way',
                   check=check_walkers),
-            Param('seed', 0, 'Seed of the lidar noise', low=0, high=2**31 - 1),
+            Param('seed', 0, 'Seed of the lidar noise and of the odometry drift signs',
+                  low=0, high=2**31 - 1),
             Param('engine', 'planar', 'Geometry engine: exact numpy (planar) or pybullet',
                   choices=('planar', 'bullet')),
         ], on_change=self._on_params_changed,
             cross_check=lambda v: None if v['range_min'] < v['range_max']
             else 'range_min must be below range_max')
         self.odom_pub = self.create_publisher(Odometry, 'odom', RELIABLE)
+        # amcl_pose as AMCL publishes it: reliable, latched, one deep.
+        self.pose_pub = self.create_publisher(PoseWithCovarianceStamped, 'amcl_pose', LATCHED)
+        self._odometry = self._make_odometry((0.0, 0.0, 0.0))
+        self._fix_now = False  # publish amcl_pose and map -> odom at the next odom tick
+        self.tf_pub = self.tf_static_pub = None
+        if self.params['publish_tf'] and TFMessage is None:
+            self.get_logger().error(f'tf2_msgs cannot be imported ({TF2_MSGS_ERROR}): running '
+                                    'without /tf and /tf_static (rerun `make`, or source a '
+                                    'ROS 2 distro)')
+        elif self.params['publish_tf']:
+            # Absolute, as tf2 listens (Nav2's multi-robot launch remaps /tf:=tf per robot).
+            self.tf_pub = self.create_publisher(TFMessage, '/tf', TF_QOS)
+            self.tf_static_pub = self.create_publisher(TFMessage, '/tf_static', TF_STATIC_QOS)
+            self._publish_static_tf()
         self.scan_pub = self.create_publisher(LaserScan, 'scan', SENSOR)
         # Absolute: every use_sim_time node listens on /clock, whatever its namespace.
         self.clock_pub = self.create_publisher(Clock, '/clock', RELIABLE)
@@ -189,7 +268,17 @@ class SimNode(Node):
             self._rebuild = True
             self._wake.notify_all()
 
+    def _make_odometry(self, pose) -> DriftingOdometry:
+        p = self.params
+        return DriftingOdometry(p['odom_drift_linear'], p['odom_drift_angular'], p['seed'],
+                                pose)
+
     def _on_params_changed(self, names: set):
+        if names & {'odom_drift_linear', 'odom_drift_angular', 'seed'}:
+            with self._lock:
+                self._odometry = self._make_odometry(self._odometry.pose)
+        if names & {'base_frame_id', 'scan_frame_id'} and self.tf_static_pub is not None:
+            self._publish_static_tf()
         if 'yaml_filename' in names:
             self._load_yaml()
         if names & WORLD_PARAMS:
@@ -306,6 +395,7 @@ class SimNode(Node):
                         self._world.close()
                     self._world = world
                     self._blockers_dirty = True
+                    self._fix_now = True
                 if pending is not None:
                     self.get_logger().info(
                         f'world from {what}: {world.static_bodies} static bodies for '
@@ -329,11 +419,13 @@ class SimNode(Node):
                 self._collision_base += world.collisions
                 world.reset(self.params['start_pose'])
                 self._cmd, self._cmd_ns = (0.0, 0.0), None
+                self._fix_now = True  # the wheels did not see the move: localisation did
                 self.get_logger().info(f'reset to {self.params["start_pose"]}')
         return world
 
     def _run(self):
         next_pub = {'odom': 0, 'scan': 0, 'clock': 0, 'collisions': 0}
+        next_fix = 0  # sim ns of the next amcl_pose and map -> odom
         anchor = None  # (wall s, sim ns) the pacing is measured from
         pace = None
         last_count = -1
@@ -358,11 +450,17 @@ class SimNode(Node):
                     world.set_command(0.0, 0.0)
                 else:
                     world.set_command(*self._cmd)
+                before = world.pose
                 world.step()
+                pose, vel = world.pose, world.velocity
+                self._odometry.step(before, pose)
+                odom_pose, odom_twist = self._odometry.pose, self._odometry.twist(*vel)
                 self._sim_ns += dt_ns
                 now = self._sim_ns
                 due = {k: now >= t for k, t in next_pub.items()}
-                pose, vel = world.pose, world.velocity
+                fix = due['odom'] and p['localization'] and (now >= next_fix or self._fix_now)
+                if fix:
+                    self._fix_now = False
                 ranges = world.scan() if due['scan'] else None
                 walkers = (world.walker_poses if due['scan'] and (
                     walkers_shown or len(world.walkers)) else None)
@@ -374,8 +472,10 @@ class SimNode(Node):
                     next_pub[key] = max(next_pub[key] + int(1e9 / rate), now)
             if due['clock']:
                 self.clock_pub.publish(Clock(clock=_stamp(now)))
+            if fix:
+                next_fix = max(next_fix + int(1e9 / p['pose_rate']), now)
             if due['odom']:
-                self.odom_pub.publish(self._odom(now, pose, vel))
+                self._publish_odometry(now, pose, odom_pose, odom_twist, fix)
             if ranges is not None:
                 self.scan_pub.publish(self._scan(now, ranges, lidar))
             if walkers is not None:
@@ -428,15 +528,40 @@ class SimNode(Node):
             throttle_duration_sec=5.0)
         return True
 
-    def _odom(self, ns: int, pose, vel) -> Odometry:
+    def _publish_odometry(self, ns: int, truth, odom_pose, twist, fix: bool):
+        """Publish odom and odom -> base_link; with ``fix``, amcl_pose and map -> odom too.
+
+        map -> odom is truth ∘ odom^-1 of this very step, so map -> odom -> base_link is
+        the true pose exactly.
+        """
+        p = self.params
+        stamp = _stamp(ns)
         msg = Odometry()
-        msg.header.stamp = _stamp(ns)
-        msg.header.frame_id = self.params['frame_id']
-        msg.child_frame_id = self.params['base_frame_id']
-        msg.pose.pose.position.x, msg.pose.pose.position.y = float(pose[0]), float(pose[1])
-        msg.pose.pose.orientation = yaw_to_quaternion(pose[2])
-        msg.twist.twist.linear.x, msg.twist.twist.angular.z = float(vel[0]), float(vel[1])
-        return msg
+        msg.header.stamp = stamp
+        msg.header.frame_id = p['odom_frame_id']
+        msg.child_frame_id = p['base_frame_id']
+        _set_pose(msg.pose.pose, odom_pose)
+        msg.twist.twist.linear.x, msg.twist.twist.angular.z = float(twist[0]), float(twist[1])
+        self.odom_pub.publish(msg)
+        transforms = [_transform(stamp, p['odom_frame_id'], p['base_frame_id'], odom_pose)]
+        if fix:
+            amcl = PoseWithCovarianceStamped()
+            amcl.header.stamp = stamp
+            amcl.header.frame_id = p['frame_id']
+            _set_pose(amcl.pose.pose, truth)
+            amcl.pose.covariance[0] = amcl.pose.covariance[7] = FIX_STD_XY ** 2
+            amcl.pose.covariance[35] = FIX_STD_YAW ** 2
+            self.pose_pub.publish(amcl)
+            future = _stamp(ns + int(round(p['transform_tolerance'] * 1e9)))
+            transforms.append(_transform(future, p['frame_id'], p['odom_frame_id'],
+                                         compose(truth, inverse(odom_pose))))
+        if self.tf_pub is not None:
+            self.tf_pub.publish(TFMessage(transforms=transforms))
+
+    def _publish_static_tf(self):
+        p = self.params
+        self.tf_static_pub.publish(TFMessage(transforms=[_transform(
+            _stamp(self._sim_ns), p['base_frame_id'], p['scan_frame_id'], (0.0, 0.0, 0.0))]))
 
     def _scan(self, ns: int, ranges, lidar: LidarConfig) -> LaserScan:
         msg = LaserScan()
@@ -483,6 +608,21 @@ class SimNode(Node):
             if self._world is not None:
                 self._world.close()
         return super().destroy_node()
+
+
+def _set_pose(pose: Pose, xyyaw):
+    pose.position.x, pose.position.y = float(xyyaw[0]), float(xyyaw[1])
+    pose.orientation = yaw_to_quaternion(float(xyyaw[2]))
+
+
+def _transform(stamp, parent: str, child: str, xyyaw) -> TransformStamped:
+    """``parent -> child``: the pose (x [m], y [m], yaw [rad]) of ``child`` in ``parent``."""
+    tf = TransformStamped()
+    tf.header.stamp, tf.header.frame_id, tf.child_frame_id = stamp, parent, child
+    tf.transform.translation.x = float(xyyaw[0])
+    tf.transform.translation.y = float(xyyaw[1])
+    tf.transform.rotation = yaw_to_quaternion(float(xyyaw[2]))
+    return tf
 
 
 def main(args=None):
