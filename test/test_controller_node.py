@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import DEFAULT_MAP, spin_until, wait_for_subscribers
+from test_frames import pose_message
 
 START = [-2.0, -0.5, 0.0]  # free space on the TurtleBot3 sandbox, facing +x
 GOAL = (-0.8, -0.5)  # 1.2 m straight ahead, at least 0.35 m from any wall on the way
@@ -16,7 +17,7 @@ def make_controller(executor, sim_time=True, **params):
     from rclpy.parameter import Parameter
 
     from mdp_planner.nodes.controller_node import ControllerNode
-    values = dict(params)
+    values = dict(pose_source='topic', **params)
     if sim_time:
         values['use_sim_time'] = True
     node = ControllerNode(parameter_overrides=[Parameter(k, value=v)
@@ -51,10 +52,14 @@ def scan_message(ranges=None, n=360, **fields):
 
 
 class Probe:
-    """Publishes routes (and, without sim_node, odometry and scans); records cmd_vel."""
+    """Publishes routes (and, without sim_node, odometry, amcl_pose and scans); records cmd_vel.
+
+    Without sim_node it is the robot: odometry in ``odom`` and the same pose on
+    ``amcl_pose`` in ``map`` (map -> odom the identity).
+    """
 
     def __init__(self, executor):
-        from geometry_msgs.msg import Twist
+        from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
         from nav_msgs.msg import Odometry, Path
         from rclpy.node import Node
         from sensor_msgs.msg import LaserScan
@@ -63,14 +68,18 @@ class Probe:
         self.node = Node('controller_probe')
         executor.add_node(self.node)
         self.executor = executor
-        self.cmds, self.odom = [], []
+        self.cmds, self.odom, self.poses = [], [], []
         self.route_pub = self.node.create_publisher(Path, 'route', RELIABLE)
         self.plan_pub = self.node.create_publisher(Path, 'plan', LATCHED)
         self.odom_pub = self.node.create_publisher(Odometry, 'odom', RELIABLE)
         self.scan_pub = self.node.create_publisher(LaserScan, 'scan', SENSOR)
         self.node.create_subscription(Twist, 'cmd_vel', self.cmds.append, RELIABLE)
+        self.amcl_pub = self.node.create_publisher(PoseWithCovarianceStamped, 'amcl_pose',
+                                                   LATCHED)
         self.node.create_subscription(Odometry, 'odom', self.odom.append, RELIABLE)
-        self._odom = Odometry
+        self.node.create_subscription(PoseWithCovarianceStamped, 'amcl_pose', self.poses.append,
+                                      LATCHED)
+        self._odom, self._amcl = Odometry, PoseWithCovarianceStamped
 
     def path(self, points):
         from mdp_planner.nodes.conversions import path_to_msg
@@ -82,20 +91,19 @@ class Probe:
         self.route_pub.publish(self.path(points))
 
     def send_odom(self, x, y, yaw, v=0.0):
-        from mdp_planner.nodes.conversions import yaw_to_quaternion
-        msg = self._odom()
-        msg.header.frame_id = 'map'
-        msg.header.stamp = self.node.get_clock().now().to_msg()
-        msg.pose.pose.position.x, msg.pose.pose.position.y = float(x), float(y)
-        msg.pose.pose.orientation = yaw_to_quaternion(yaw)
+        stamp = self.node.get_clock().now().to_msg()
+        msg = pose_message(self._odom, 'odom', x, y, yaw, stamp)
         msg.twist.twist.linear.x = float(v)
         self.odom_pub.publish(msg)
+        if math.isfinite(x) and math.isfinite(y):
+            self.amcl_pub.publish(pose_message(self._amcl, 'map', x, y, yaw, stamp))
 
     def send_scan(self, ranges=None, n=360, **fields):
         self.scan_pub.publish(scan_message(ranges, n, **fields))
 
     def pose(self):
-        p = self.odom[-1].pose.pose.position
+        """The robot's map-frame (x, y) [m]: the latest amcl_pose."""
+        p = self.poses[-1].pose.pose.position
         return p.x, p.y
 
     def speed(self):
@@ -131,7 +139,7 @@ def test_straight_route_arrives_and_stops(ros, executor, controller):
     ctrl = make_controller(executor, controller_type=controller)
     assert ctrl.active == controller
     probe = Probe(executor)
-    assert spin_until(executor, lambda: probe.odom and ctrl._scan is not None)
+    assert spin_until(executor, lambda: probe.odom and probe.poses and ctrl._scan is not None)
     probe.send_route([START[:2], GOAL])
     tol = ctrl.params['goal_tolerance']
     assert spin_until(executor, lambda: ctrl._arrived, timeout=30.0), probe.pose()
@@ -152,7 +160,7 @@ def test_empty_route_stops_the_robot(ros, executor):
     make_sim(executor)
     ctrl = make_controller(executor)
     probe = Probe(executor)
-    assert spin_until(executor, lambda: probe.odom and ctrl._scan is not None)
+    assert spin_until(executor, lambda: probe.odom and probe.poses and ctrl._scan is not None)
     probe.send_route([START[:2], GOAL])
     assert spin_until(executor, lambda: probe.odom and probe.odom[-1].twist.twist.linear.x
                       > 0.1, timeout=10.0)

@@ -205,25 +205,27 @@ class NavigateClient:
     ``go_to_pose`` sends a goal (True when accepted), ``is_task_complete`` spins and says
     whether the result is in, ``get_feedback`` is the latest feedback, ``cancel_task``
     cancels, ``get_result`` is ``(GoalStatus, Result)``. Every feedback message and every
-    ``odom`` / ``cmd_vel`` message is kept for the checks.
+    ``odom`` / ``amcl_pose`` (the map-frame pose) / ``cmd_vel`` message is kept for the checks.
     """
 
     def __init__(self, executor, namespace=''):
         import rclpy
-        from geometry_msgs.msg import Twist
+        from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
         from nav2_msgs.action import NavigateToPose
         from nav_msgs.msg import Odometry
         from rclpy.action import ActionClient
 
-        from mdp_planner.nodes.qos import RELIABLE
+        from mdp_planner.nodes.qos import LATCHED, RELIABLE
         self.executor = executor
         self.node = rclpy.create_node(f'navigate_client_{uuid.uuid4().hex[:8]}',
                                       namespace=namespace)
         executor.add_node(self.node)
         self.action = NavigateToPose
         self.client = ActionClient(self.node, NavigateToPose, 'navigate_to_pose')
-        self.odom, self.cmds = [], []
+        self.odom, self.cmds, self.poses = [], [], []
         self.node.create_subscription(Odometry, 'odom', self.odom.append, RELIABLE)
+        self.node.create_subscription(PoseWithCovarianceStamped, 'amcl_pose', self.poses.append,
+                                      LATCHED)
         self.node.create_subscription(Twist, 'cmd_vel', self.cmds.append, RELIABLE)
         self.feedback = []
         self._handle = self._result = None
@@ -287,7 +289,7 @@ def stack(ros, tmp_path_factory):
     try:
         assert client.client.wait_for_server(timeout_sec=60.0), 'navigate_to_pose not served'
         # The first goal waits for nothing: map, roadmap and odometry are in.
-        assert client.spin(lambda: client.odom, 60.0), 'no odometry'
+        assert client.spin(lambda: client.odom and client.poses, 60.0), 'no odometry'
         yield client
     finally:
         os.killpg(proc.pid, signal.SIGINT)
@@ -300,7 +302,8 @@ def stack(ros, tmp_path_factory):
 
 
 def robot_xy(client):
-    p = client.odom[-1].pose.pose.position
+    """The robot's map-frame (x, y) [m]: the latest amcl_pose (odom is in the odom frame)."""
+    p = client.poses[-1].pose.pose.position
     return p.x, p.y
 
 

@@ -1,10 +1,12 @@
 """The stack's monitor: sends the goal, drops blockers, and records a run of the whole stack.
 
 It is the tester/user side of the stack: it waits until the map, the roadmap and the
-robot's odometry are there, publishes ``goal_pose``, optionally places blockers on the
-first plan (``blockers``, geometry_msgs/PoseArray, read by sim_node), and records every
+robot's map-frame pose are there, publishes ``goal_pose``, optionally places blockers on
+the first plan (``blockers``, geometry_msgs/PoseArray, read by sim_node), and records every
 plan, route and pose (sim time), and the walkers' poses (``walker_poses``), into a
-:class:`~mdp_planner.tools.record.RunRecord`.
+:class:`~mdp_planner.tools.record.RunRecord`. The poses are map-frame, as every node gets
+them (:class:`~mdp_planner.nodes.localization.MapPose`: TF or ``amcl_pose``, moved on with
+each ``odom``); speeds come from ``odom``.
 
 An empty plan after the goal means the planner rejected it: the run ends at once, with the
 reason the planner logged (its last error on ``/rosout``, which is global like ``/clock``).
@@ -26,9 +28,12 @@ from std_msgs.msg import UInt32
 from visualization_msgs.msg import MarkerArray
 
 from mdp_planner.core.polyline import nearest_segment, path_length, point_along
+from mdp_planner.nodes import localization
 from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_points, pose_xy_yaw,
                                            yaw_to_quaternion)
+from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
+from mdp_planner.nodes.validation import DropLog, check_frame
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
 from mdp_planner.tools.record import RunRecord
 
@@ -58,7 +63,12 @@ class StackMonitor(Node):
                   low=0.01, high=5.0),
             Param('blocker_distance', 1.6, 'Demo blocker: arc length [m] along the first '
                   'plan where it is dropped', low=0.3, high=100.0),
+            Param('frame_id', 'map', 'The map frame: goal, blockers and recorded poses',
+                  check=check_frame),
+            *localization.PARAMS,
         ])
+        self.drops = DropLog(self.get_logger())
+        self.localization = MapPose(self, self.params, self.drops.drop)
         record.goal_tolerance = self.params['goal_tolerance']
         self.record = record
         self.lock = threading.Lock()
@@ -103,9 +113,14 @@ class StackMonitor(Node):
             self.record.roadmap = {'nodes': nodes.round(4).tolist(), 'edges': edges.tolist()}
 
     def odom_callback(self, msg):
-        x, y, yaw = pose_xy_yaw(msg.pose.pose)
-        if not all(math.isfinite(v) for v in (x, y, yaw)):
+        reason = self.localization.odometry(msg)
+        if reason is not None:
+            self.drops.drop('odom', reason)
             return
+        pose = self.localization.pose()
+        if pose is None:
+            return
+        x, y, yaw = pose[:3]
         v = math.hypot(msg.twist.twist.linear.x, msg.twist.twist.linear.y)
         t = self.now_s()
         with self.lock:
@@ -165,7 +180,7 @@ class StackMonitor(Node):
 
     def _publish_blockers(self):
         msg = PoseArray()
-        msg.header.frame_id = 'map'
+        msg.header.frame_id = self.params['frame_id']
         msg.header.stamp = self.get_clock().now().to_msg()
         for x, y in self.blockers:
             pose = Pose()
@@ -203,7 +218,7 @@ class StackMonitor(Node):
         """Publish the goal (and any blockers given up front)."""
         gx, gy, gyaw = self.record.goal
         msg = PoseStamped()
-        msg.header.frame_id = 'map'
+        msg.header.frame_id = self.params['frame_id']
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.pose.position.x, msg.pose.position.y = float(gx), float(gy)
         msg.pose.orientation = yaw_to_quaternion(float(gyaw))
@@ -249,7 +264,7 @@ class StackMonitor(Node):
         """One status line: sim time, distance to go, ETA (sim s), route changes, collisions."""
         with self.lock:
             if self.pose is None:
-                return 'waiting for odometry'
+                return 'waiting for the map-frame pose'
             if not self.goal_sent:
                 return f't={self.record.sim_time:7.2f} s  waiting for the map and roadmap'
             to_go = self.distance_to_go()

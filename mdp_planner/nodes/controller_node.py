@@ -1,13 +1,15 @@
 """controller_node: follow the route with the TD3 actor (or pure pursuit), publish cmd_vel.
 
-Follows ``route`` (the latched ``plan`` until a route arrives) with ``odom`` and ``scan``:
-at ``control_rate`` Hz it steers to the point ``lookahead`` ahead on the path, by the TD3
-actor on :mod:`mdp_planner.core.observation` (the contract it was trained on) or by pure
-pursuit (also the fallback when no model loads), and publishes ``cmd_vel``. A scan
-reading within ``safety_distance`` of the direction of travel turns forward motion into
-a slow back-off toward the path; it stops at the goal, on an empty path, on silent or
-non-finite odometry and on a silent lidar. Malformed messages are dropped with a reason, and
-what it publishes is finite and within the speed limits whatever came in.
+Follows ``route`` (the latched ``plan`` until a route arrives; both in the map frame) on
+the robot's map-frame pose (:class:`~mdp_planner.nodes.localization.MapPose`: TF or
+``amcl_pose``), with velocities from ``odom`` and the ``scan``: at ``control_rate`` Hz it
+steers to the point ``lookahead`` ahead on the path, by the TD3 actor on
+:mod:`mdp_planner.core.observation` (the contract it was trained on) or by pure pursuit
+(also the fallback when no model loads), and publishes ``cmd_vel``. A scan reading within
+``safety_distance`` of the direction of travel turns forward motion into a slow back-off
+toward the path; it stops at the goal, on an empty path, on silent or non-finite
+odometry, without a map pose and on a silent lidar. Malformed messages are dropped with a
+reason, and what it publishes is finite and within the speed limits whatever came in.
 """
 
 from __future__ import annotations
@@ -26,11 +28,13 @@ from sensor_msgs.msg import LaserScan
 from mdp_planner import package_paths
 from mdp_planner.core.observation import ObservationConfig, action_to_command, build_observation
 from mdp_planner.core.pure_pursuit import PathTracker, PurePursuit, to_robot_frame
-from mdp_planner.nodes.conversions import msg_to_points, pose_xy_yaw
+from mdp_planner.nodes import localization
+from mdp_planner.nodes.conversions import msg_to_points
+from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
 from mdp_planner.nodes.spin import spin_node
-from mdp_planner.nodes.validation import DropLog, check_laser_scan, check_odometry, check_path
+from mdp_planner.nodes.validation import DropLog, check_frame, check_laser_scan, check_path
 
 if TYPE_CHECKING:
     from mdp_planner.core.td3 import TD3
@@ -80,16 +84,17 @@ class ControllerNode(Node):
                   low=0.01, high=60.0),
             Param('scan_timeout', 1.0, 'Stop when no valid scan came for this long [s] '
                   '(every controller: the safety stop needs the scan)', low=0.01, high=60.0),
+            Param('frame_id', 'map', 'The map frame: routes and plans must be in it, the '
+                  'robot steers on its pose in it', check=check_frame),
+            *localization.PARAMS,
         ], on_change=self._on_params_changed)
         self.model: Optional[TD3] = None
         self.obs_config = ObservationConfig()
         self.active = 'pure_pursuit'
         self._load_controller()
-        self._pose = None  # (x, y, yaw) [m, m, rad]
         self._vel = (0.0, 0.0)
         self._odom_time = None  # node-clock seconds of the last good odometry
         self._odom_wall = None  # time.monotonic() of the last good odometry
-        self._odom_frame = ''
         self._scan = None
         self._scan_time = None
         self._binner_key = None
@@ -99,6 +104,7 @@ class ControllerNode(Node):
         self._pursuit = self._make_pursuit()
         self._stopped = True  # the last published command was zero (or none yet)
         self.drops = DropLog(self.get_logger())
+        self.localization = MapPose(self, self.params, self.drops.drop)
         self._arrived = False
         self._careful_until = 0.0  # path arc length [m] up to which recovery tracking holds
         self.last_step_s = 0.0  # wall time of the last control step [s]
@@ -180,8 +186,8 @@ class ControllerNode(Node):
         return self.get_clock().now().nanoseconds * 1e-9
 
     def _set_path(self, msg: Path, source: str):
-        # The path must be in odometry's frame (the first odometry names it).
-        reason = check_path(msg, self._odom_frame or None)
+        # The robot steers on its map pose: a path in another frame cannot be followed.
+        reason = check_path(msg, self.params['frame_id'])
         if reason is not None:
             self.drops.drop(source, reason)
             return
@@ -209,18 +215,16 @@ class ControllerNode(Node):
             self._set_path(msg, 'plan')
 
     def odom_callback(self, msg: Odometry):
-        reason = check_odometry(msg)
+        """Velocities and liveness; the pose only moves the map pose on (never is one)."""
+        reason = self.localization.odometry(msg)
         if reason is not None:
             self.drops.drop('odom', f'{reason}; stopping')
-            self._pose, self._odom_time = None, None
+            self._odom_time = None
             self._stop()
             return
-        x, y, yaw = pose_xy_yaw(msg.pose.pose)
-        v, omega = msg.twist.twist.linear.x, msg.twist.twist.angular.z
-        self._pose, self._vel = (x, y, yaw), (v, omega)
+        self._vel = (msg.twist.twist.linear.x, msg.twist.twist.angular.z)
         self._odom_time = self._now()
         self._odom_wall = time.monotonic()
-        self._odom_frame = msg.header.frame_id
 
     def scan_callback(self, msg: LaserScan):
         reason = check_laser_scan(msg)
@@ -362,12 +366,16 @@ class ControllerNode(Node):
         now = self._now()
         if self._tracker is None or self._arrived:
             return self._stop()
-        if self._pose is None or self._odom_time is None or \
-                now - self._odom_time > self.params['odom_timeout']:
+        if self._odom_time is None or now - self._odom_time > self.params['odom_timeout']:
             if not self._stopped:
                 self.get_logger().warning('no recent odometry: stopping')
             return self._stop()
-        pose = self._pose
+        pose = self.localization.pose()
+        if pose is None:
+            if not self._stopped:
+                self.get_logger().warning('no map-frame pose yet: stopping')
+            return self._stop()
+        pose = pose[:3]
         goal = self._tracker.goal
         if math.hypot(goal[0] - pose[0], goal[1] - pose[1]) <= self.params['goal_tolerance']:
             self._arrived = True

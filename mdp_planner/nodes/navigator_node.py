@@ -1,7 +1,8 @@
 """navigator_node: serve ``navigate_to_pose`` (nav2_msgs/action/NavigateToPose) on the stack.
 
 A goal is checked (map frame, finite), published on ``goal_pose`` and followed through
-``plan``, ``route``, ``odom``, ``cmd_vel``, ``collisions`` and planner_node's errors on
+``plan``, ``route``, the map-frame pose (:mod:`~mdp_planner.nodes.localization`: TF or
+``amcl_pose``), ``odom`` (velocities), ``cmd_vel``, ``collisions`` and planner_node's errors on
 ``/rosout`` by :class:`mdp_planner.core.navigation.Navigation`, which says what feedback
 to send (``feedback_rate`` Hz, wall clock) and how the goal ends. Cancel, and an abort for
 no progress or a blocked robot, stop the robot with an empty Path on ``route`` (on which
@@ -17,7 +18,7 @@ import math
 import time
 from types import SimpleNamespace
 
-from geometry_msgs.msg import PoseStamped, Twist
+from geometry_msgs.msg import Pose, PoseStamped, Twist
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import Log
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
@@ -26,16 +27,19 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
+from rclpy.time import Time
 from std_msgs.msg import UInt32
 
 from mdp_planner.core.navigation import (ABORTED, CANCELED, SUCCEEDED, Navigation,
                                          NavigatorSettings, Outcome, ends_near, invalid_goal)
-from mdp_planner.nodes.conversions import msg_to_points, pose_xy_yaw
+from mdp_planner.nodes import localization
+from mdp_planner.nodes.conversions import msg_to_points, yaw_to_quaternion
+from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
 from mdp_planner.nodes.spin import spin_node
-from mdp_planner.nodes.validation import (DropLog, check_frame, check_odometry, check_path,
-                                          check_pose_stamped, check_twist)
+from mdp_planner.nodes.validation import (DropLog, check_frame, check_path, check_pose_stamped,
+                                          check_twist)
 
 try:
     from nav2_msgs.action import NavigateToPose
@@ -80,6 +84,7 @@ PARAMS = [
     Param('planner_node_name', 'planner_node', 'Name of the planner node whose /rosout '
           'errors give the reason of a rejected goal (same namespace as this node)',
           check=lambda v: None if v.strip() else 'must not be empty'),
+    *localization.PARAMS,
 ]
 
 
@@ -132,6 +137,7 @@ class NavigatorNode(Node):
         self.create_subscription(PoseStamped, 'goal_pose', self.goal_pose_callback, RELIABLE)
         self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
         self.create_subscription(Path, 'route', self.route_callback, RELIABLE)
+        self.localization = MapPose(self, self.params, self._drops.drop)
         self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
         self.create_subscription(Twist, 'cmd_vel', self.cmd_vel_callback, RELIABLE)
         self.create_subscription(UInt32, 'collisions', self.collisions_callback, RELIABLE)
@@ -284,30 +290,19 @@ class NavigatorNode(Node):
             return None
         return points
 
-    def map_pose(self, msg: Odometry):
-        """The robot's map-frame pose (x, y, yaw) [m, m, rad] from ``msg``, or None.
-
-        The one place that says where the robot is: today odometry whose frame is the map
-        frame (sim_node's ground truth); a pose in any other frame is dropped, never used
-        as if it were map-frame. TF ``map -> base_link`` / ``amcl_pose`` plug in here.
-        """
-        frame = self.params['frame_id']
-        if msg.header.frame_id != frame:
-            self._drops.drop('odom', f'pose in frame "{msg.header.frame_id}", not "{frame}": '
-                             'the navigator needs the map-frame pose')
-            return None
-        return pose_xy_yaw(msg.pose.pose)
-
     def odom_callback(self, msg):
-        """Velocity (and, for now, the map-frame pose) of the robot."""
-        error = check_odometry(msg)
+        """Velocity of the robot; with it, its map-frame pose (MapPose, never odom's own)."""
+        error = self.localization.odometry(msg)
         if error:
             self._drops.drop('odom', f'{error}; keeping the last good pose')
             return
         now = self._now()
-        pose = self.map_pose(msg)
+        pose = self.localization.pose()
         if pose is not None:
-            self._pose_msg = (msg.header.stamp, msg.pose.pose)
+            msg_pose = Pose()
+            msg_pose.position.x, msg_pose.position.y = float(pose.x), float(pose.y)
+            msg_pose.orientation = yaw_to_quaternion(pose.yaw)
+            self._pose_msg = (Time(nanoseconds=int(round(pose.stamp * 1e9))).to_msg(), msg_pose)
         nav = self._active()
         if nav is None:
             return
