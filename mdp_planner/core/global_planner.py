@@ -24,6 +24,11 @@ from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.core.search import ALGORITHMS, shortest_path
 
 GRAPHS = ('roadmap', 'grid')
+# Plan.code: why a plan failed, named after Nav2's ComputePathToPose error codes (lower
+# case), so that a planner server can report each failure as Nav2 does.
+ERROR_CODES = ('unknown', 'invalid_planner', 'tf_error', 'start_outside_map',
+               'goal_outside_map', 'start_occupied', 'goal_occupied', 'timeout',
+               'no_valid_path')
 
 
 def snap_to_free(grid: OccupancyGrid, point, tolerance: float, allow_unknown: bool = False):
@@ -44,7 +49,8 @@ def snap_to_free(grid: OccupancyGrid, point, tolerance: float, allow_unknown: bo
     cells = cells[grid.in_bounds(cells)]
     if len(cells) == 0:
         return None
-    cells = cells[grid.free_mask(allow_unknown)[cells[:, 1], cells[:, 0]]]
+    # blocked() is cached; free_mask() would allocate a whole-map array per call.
+    cells = cells[~grid.blocked(allow_unknown)[cells[:, 1], cells[:, 0]]]
     if len(cells) == 0:
         return None
     centres = grid.cell_to_world(cells)
@@ -77,7 +83,10 @@ class PlanSettings:
 
 @dataclass
 class Plan:
-    """A planning result: ``points`` (K, 2) [m, map frame]; ``error`` non-empty on failure."""
+    """A planning result: ``points`` (K, 2) [m, map frame].
+
+    On failure ``error`` says why in words and ``code`` (one of ERROR_CODES) in kind.
+    """
 
     points: np.ndarray
     cost: float = math.inf
@@ -85,6 +94,7 @@ class Plan:
     graph: str = ''
     error: str = ''
     notes: list = field(default_factory=list)
+    code: str = ''
 
     @property
     def ok(self) -> bool:
@@ -194,31 +204,42 @@ class GlobalPlanner:
             self.grid_graph(s)
 
     # ------------------------------------------------------------------ planning
-    def plan(self, start, goal, s: Optional[PlanSettings] = None) -> Plan:
-        """Plan from ``start`` to ``goal`` ((x, y) [m], map frame) with settings ``s``."""
+    def plan(self, start, goal, s: Optional[PlanSettings] = None,
+             goal_tolerance: Optional[float] = None) -> Plan:
+        """Plan from ``start`` to ``goal`` ((x, y) [m], map frame) with settings ``s``.
+
+        ``goal_tolerance`` [m] replaces ``s.goal_tolerance`` for the goal only (a request's
+        own snap radius); the start always snaps within ``s.goal_tolerance``.
+        """
         s = s or PlanSettings()
         empty = np.zeros((0, 2))
         if s.algorithm not in ALGORITHMS or s.graph not in GRAPHS:
-            return Plan(empty, error=f'unknown algorithm {s.algorithm!r} or graph {s.graph!r}')
+            return Plan(empty, error=f'unknown algorithm {s.algorithm!r} or graph {s.graph!r}',
+                        code='invalid_planner')
         if self.grid is None:
-            return Plan(empty, error='no map received yet')
+            return Plan(empty, error='no map received yet', code='unknown')
         start = np.asarray(start, dtype=np.float64).reshape(-1)[:2]
         goal = np.asarray(goal, dtype=np.float64).reshape(-1)[:2]
+        own = goal_tolerance is not None
+        tolerances = {'start': ('goal_tolerance', s.goal_tolerance),
+                      'goal': ('the requested tolerance', goal_tolerance) if own
+                      else ('goal_tolerance', s.goal_tolerance)}
         notes = []
         cgrid, free, cost = self._checks(s)
         ends = []
         for name, p in (('start', start), ('goal', goal)):
             if not np.all(np.isfinite(p)):
-                return Plan(empty, error=f'{name} {p.tolist()} is not finite')
+                return Plan(empty, error=f'{name} {p.tolist()} is not finite', code='unknown')
             if not self.grid.in_bounds(self.grid.world_to_cell(p[None]))[0]:
                 return Plan(empty, error=f'{name} ({p[0]:.3f}, {p[1]:.3f}) is outside the map '
-                            f'(bounds {tuple(round(float(b), 3) for b in self.grid.bounds())})')
-            snapped = snap_to_free(cgrid, p, s.goal_tolerance, s.allow_unknown)
+                            f'(bounds {tuple(round(float(b), 3) for b in self.grid.bounds())})',
+                            code=f'{name}_outside_map')
+            label, tolerance = tolerances[name]
+            snapped = snap_to_free(cgrid, p, tolerance, s.allow_unknown)
             if snapped is None:
-                return Plan(empty, error=(
+                return Plan(empty, code=f'{name}_occupied', error=(
                     f'{name} ({p[0]:.3f}, {p[1]:.3f}) is in an obstacle (inflated by '
-                    f'{s.robot_radius} m) and no free cell is within goal_tolerance '
-                    f'{s.goal_tolerance} m'))
+                    f'{s.robot_radius} m) and no free cell is within {label} {tolerance} m'))
             if not np.array_equal(snapped, p):
                 notes.append(f'{name} ({p[0]:.3f}, {p[1]:.3f}) is in an obstacle: moved '
                              f'{float(np.hypot(*(snapped - p))):.3f} m to '
@@ -234,7 +255,7 @@ class GlobalPlanner:
         else:
             points, error = self._plan_grid(start, goal, s, cgrid)
         if error:
-            return Plan(empty, graph=mode, error=error, notes=notes)
+            return Plan(empty, graph=mode, error=error, notes=notes, code='no_valid_path')
         points = smoothing_mod.smooth(
             points, free, s.smoothing, cost, n_particles=s.pso_particles,
             iters=s.pso_iterations, seed=s.seed, radius=s.pso_radius, w=s.pso_inertia,
