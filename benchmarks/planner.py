@@ -10,14 +10,15 @@ Four parts, each compared side by side in one run against its anchor:
    held fixed during the queries (only each query's start and goal join it).
 2. ros: goal_pose -> plan latency through ROS (planner_node in this process, a separate
    node publishing goals and timing the plan's arrival), p50 / p99 over 200 goals on
-   depot (5k-node roadmap) and warehouse (20k-node roadmap).
+   depot (5k-node roadmap) and warehouse (20k-node roadmap); beside it the ``get_plan``
+   service (nav_msgs/srv/GetPlan) round trip from the same client node, 200 requests.
 3. pso: our PSO against pyswarms ``GlobalBestPSO`` at equal evaluations (same swarm,
    same iterations, same weights) on f(x, y) = x^2 + y^2 + 1 and a 30-D sphere.
 4. smoothing: roadmap plan length (none / shortcut / PSO) over the 8-connected grid
    optimum between the same cells, 500 queries on depot.
 
-Prints tables on stdout (progress on stderr) and writes benchmarks/results/planner.json.
-``--quick`` runs a smaller configuration in a minute or two.
+Prints tables on stdout (progress on stderr) and writes benchmarks/results/planner.json
+(``--out`` another file). ``--quick`` runs a smaller configuration in a minute or two.
 """
 
 from __future__ import annotations
@@ -249,18 +250,33 @@ def part_ros(cfg):
     import rclpy
     rclpy.init()
     try:
-        return [ros_latency(name, n, cfg['goals']) for name, n in
-                (('depot', 5000), ('warehouse', 20000))]
+        return [row for name, n in (('depot', 5000), ('warehouse', 20000))
+                for row in ros_latency(name, n, cfg['goals'], cfg['plan_requests'])]
     finally:
         rclpy.try_shutdown()
 
 
-def ros_latency(name, n_nodes, n_goals):
-    """Run planner_node on map ``name`` and time ``n_goals`` goal -> plan round trips."""
+def latency_row(name, rm, interface, lat, empty):
+    """One latency table row: ``lat`` [s] per request (NaN: no answer)."""
+    lat = np.array(lat) * 1e3
+    ok = np.isfinite(lat)
+    return dict(map=name, interface=interface, roadmap_nodes=rm.n_nodes, goals=len(lat),
+                answered=int(ok.sum()), empty_plans=int(empty),
+                p50_ms=float(np.percentile(lat[ok], 50)),
+                p99_ms=float(np.percentile(lat[ok], 99)), max_ms=float(lat[ok].max()))
+
+
+def ros_latency(name, n_nodes, n_goals, n_requests):
+    """Run planner_node on map ``name``; time goal_pose -> plan and get_plan round trips.
+
+    ``n_goals`` goals, then ``n_requests`` requests; one row for each interface.
+    """
     import rclpy
-    from geometry_msgs.msg import PoseStamped
+    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
     from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
     from nav_msgs.msg import Odometry, Path as PathMsg
+    from nav_msgs.srv import GetPlan
+    from rclpy.parameter import Parameter
     from visualization_msgs.msg import MarkerArray
 
     from mdp_planner.nodes.conversions import grid_to_msg, roadmap_to_markers
@@ -277,12 +293,14 @@ def ros_latency(name, n_nodes, n_goals):
     # The offset moves a node's point off the node; a few such points leave inflated free
     # space, so draw from a seeded permutation until exactly n_goals + 1 (start) are free.
     cand = rm.nodes[rng.permutation(ids)] + 0.005
-    goals = cand[inflated.is_free(cand)][:n_goals + 1]
-    if len(goals) < n_goals + 1:
+    goals = cand[inflated.is_free(cand)][:max(n_goals, n_requests) + 1]
+    if len(goals) < max(n_goals, n_requests) + 1:
         raise RuntimeError(f'{name}: only {len(goals)} free goals on the roadmap')
     start = goals[0]
-    goals = goals[1:]
-    planner = PlannerNode()
+    requests = goals[1:n_requests + 1]
+    goals = goals[1:n_goals + 1]
+    # The map-frame pose from amcl_pose (the pip-only set-up's source; a distro's TF too).
+    planner = PlannerNode(parameter_overrides=[Parameter('pose_source', value='topic')])
     io = rclpy.create_node('planner_bench_io')
     got = threading.Event()
     arrivals = []
@@ -294,31 +312,44 @@ def ros_latency(name, n_nodes, n_goals):
     map_pub = io.create_publisher(OccupancyGridMsg, 'map', LATCHED)
     rm_pub = io.create_publisher(MarkerArray, 'roadmap', LATCHED)
     odom_pub = io.create_publisher(Odometry, 'odom', RELIABLE)
+    amcl_pub = io.create_publisher(PoseWithCovarianceStamped, 'amcl_pose', LATCHED)
     goal_pub = io.create_publisher(PoseStamped, 'goal_pose', RELIABLE)
+    client = io.create_client(GetPlan, 'get_plan')
     executors = IsolatedExecutors([planner, io])  # as the stack runs them in one process
     executors.start()
     try:
         deadline = time.monotonic() + 30
         while (goal_pub.get_subscription_count() == 0 or odom_pub.get_subscription_count() == 0
-               or planner.plan_pub.get_subscription_count() == 0):
+               or planner.plan_pub.get_subscription_count() == 0
+               or not client.service_is_ready()):
             if time.monotonic() > deadline:
                 raise RuntimeError('discovery timed out')
             time.sleep(0.01)
         stamp = io.get_clock().now().to_msg()
         map_pub.publish(grid_to_msg(grid, 'map', stamp))
         rm_pub.publish(roadmap_to_markers(rm.nodes, rm.edges, 'map', stamp))
-        odom = Odometry()
-        odom.pose.pose.position.x, odom.pose.pose.position.y = map(float, start)
-        while planner.planner._gen['roadmap'] == 0 or planner._odom is None:
+        # The robot at the start: amcl_pose in map, odometry (identity map -> odom) in odom.
+        odom, fix = Odometry(), PoseWithCovarianceStamped()
+        odom.header.frame_id, fix.header.frame_id = 'odom', 'map'
+        for pose in (odom.pose.pose, fix.pose.pose):
+            pose.position.x, pose.position.y = map(float, start)
+            pose.orientation.w = 1.0
+        while planner.planner._gen['roadmap'] == 0 or planner.localization.pose() is None:
+            odom.header.stamp = fix.header.stamp = io.get_clock().now().to_msg()
             odom_pub.publish(odom)
+            amcl_pub.publish(fix)
             time.sleep(0.05)
 
-        def send(xy):
+        def pose(xy):
             msg = PoseStamped()
             msg.header.frame_id = 'map'
             msg.header.stamp = io.get_clock().now().to_msg()
             msg.pose.position.x, msg.pose.position.y = map(float, xy)
             msg.pose.orientation.w = 1.0
+            return msg
+
+        def send(xy):
+            msg = pose(xy)
             got.clear()
             t0 = time.perf_counter()
             goal_pub.publish(msg)
@@ -330,13 +361,27 @@ def ros_latency(name, n_nodes, n_goals):
             dt, poses = send(xy)
             lat.append(dt)
             empty += poses == 0
+        rows = [latency_row(name, rm, 'goal_pose', lat, empty)]
+
+        def call(xy):
+            # From the start pose, as the goals above plan from the odometry pose.
+            done = threading.Event()
+            t0 = time.perf_counter()
+            future = client.call_async(GetPlan.Request(start=pose(start), goal=pose(xy)))
+            future.add_done_callback(lambda _: done.set())
+            ok = done.wait(10.0)
+            dt = time.perf_counter() - t0
+            return (dt, len(future.result().plan.poses)) if ok else (math.nan, 0)
+        call(requests[-1] - 0.01)  # warm-up
+        lat, empty = [], 0
+        for xy in tqdm(requests, desc=f'get_plan {name}', file=sys.stderr, leave=False):
+            dt, poses = call(xy)
+            lat.append(dt)
+            empty += poses == 0
+        rows.append(latency_row(name, rm, 'get_plan', lat, empty))
     finally:
         executors.shutdown()
-    lat = np.array(lat) * 1e3
-    ok = np.isfinite(lat)
-    return dict(map=name, roadmap_nodes=rm.n_nodes, goals=len(lat), answered=int(ok.sum()),
-                empty_plans=int(empty), p50_ms=float(np.percentile(lat[ok], 50)),
-                p99_ms=float(np.percentile(lat[ok], 99)), max_ms=float(lat[ok].max()))
+    return rows
 
 
 # ---------------------------------------------------------------------- 3. PSO
@@ -458,13 +503,14 @@ def print_tables(res):
               f"-> OMPL/ours {f['ompl_p50_ms'] / f['ours_p50_ms']:.2f}x at p50")
         print()
     if 'ros' in res:
-        print('goal_pose -> plan latency through ROS (planner_node defaults: dijkstra, '
-              'shortcut)')
-        print(f"{'map':<10}{'roadmap':>8}{'goals':>7}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}"
-              f"{'empty':>7}")
+        print('Latency through ROS (planner_node defaults: dijkstra, shortcut): goal_pose '
+              '-> latched plan, and the get_plan service round trip')
+        print(f"{'map':<10}{'interface':<11}{'roadmap':>8}{'answered':>10}{'p50 ms':>9}"
+              f"{'p99 ms':>9}{'max ms':>9}{'empty':>7}")
         for r in res['ros']:
-            print(f"{r['map']:<10}{r['roadmap_nodes']:>8}{r['answered']:>4}/{r['goals']:<3}"
-                  f"{r['p50_ms']:>8.1f}{r['p99_ms']:>9.1f}{r['max_ms']:>9.1f}"
+            print(f"{r['map']:<10}{r.get('interface', 'goal_pose'):<11}{r['roadmap_nodes']:>8}"
+                  f"{r['answered']:>6}/{r['goals']:<3}"
+                  f"{r['p50_ms']:>9.1f}{r['p99_ms']:>9.1f}{r['max_ms']:>9.1f}"
                   f"{r['empty_plans']:>7}")
         print()
     if 'pso' in res:
@@ -496,26 +542,27 @@ def main():
     parts = {'search': part_search, 'full_query': part_full_query, 'ros': part_ros,
              'pso': part_pso, 'smoothing': part_smoothing}
     p.add_argument('--parts', nargs='+', default=list(parts), choices=list(parts))
+    p.add_argument('--out', type=Path, default=ROOT / 'benchmarks' / 'results' / 'planner.json',
+                   help='JSON results file (default: benchmarks/results/planner.json)')
     args = p.parse_args()
     if args.quick:
         cfg = dict(sizes=(1000, 10000, 100000), queries=60, scipy_queries=20,
                    nx_queries={1000: 20, 10000: 10, 100000: 3}, full_queries=100,
-                   ompl_queries=30, goals=50, sphere_iters=300, pso_repeats=3,
-                   smooth_queries=100)
+                   ompl_queries=30, goals=50, plan_requests=200, sphere_iters=300,
+                   pso_repeats=3, smooth_queries=100)
     else:
         cfg = dict(sizes=(1000, 10000, 100000), queries=300, scipy_queries=60,
                    nx_queries={1000: 100, 10000: 40, 100000: 12}, full_queries=500,
-                   ompl_queries=100, goals=200, sphere_iters=1000, pso_repeats=10,
-                   smooth_queries=500)
+                   ompl_queries=100, goals=200, plan_requests=200, sphere_iters=1000,
+                   pso_repeats=10, smooth_queries=500)
     res = {'quick': args.quick, 'config': {k: (v if not isinstance(v, dict) else
                                                {str(a): b for a, b in v.items()})
                                            for k, v in cfg.items()}}
     for name in args.parts:
         res[name] = parts[name](cfg)
     print_tables(res)
-    out = ROOT / 'benchmarks' / 'results' / 'planner.json'
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=2) + '\n')
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(res, indent=2) + '\n')
 
 
 if __name__ == '__main__':

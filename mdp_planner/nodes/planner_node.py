@@ -1,9 +1,13 @@
-"""planner_node: global plans on the roadmap (or the grid), published latched on ``plan``.
+"""planner_node: global plans on the roadmap (or the grid), on ``plan`` and on request.
 
-Subscribes ``map``, ``roadmap``, ``keepout_mask`` (latched), ``odom`` and ``goal_pose``;
-publishes a nav_msgs/Path in the map frame, or an empty one with a logged error for a
-goal it cannot plan to. All planning runs in one worker thread; callbacks only hand
-messages over.
+Subscribes ``map``, ``roadmap``, ``keepout_mask`` (latched), the robot's map-frame pose
+(TF or ``amcl_pose`` moved on by ``odom``: :mod:`~mdp_planner.nodes.localization`),
+``initialpose`` and ``goal_pose``; publishes a nav_msgs/Path (latched) for every goal, an
+empty one with a logged error for a goal it cannot plan to, and serves ``get_plan``
+(nav_msgs/srv/GetPlan).
+Every message is checked where it arrives; a bad one is dropped with a throttled log line
+and nothing is half-applied. All planning runs in one worker thread: callbacks only check
+and hand over, so the executor never waits for a plan.
 """
 
 from __future__ import annotations
@@ -11,26 +15,41 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import fields
+from collections import Counter
+from dataclasses import dataclass, field, fields
+from types import SimpleNamespace
+from typing import Optional
 
 import numpy as np
-from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, Quaternion
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry, Path
+from nav_msgs.srv import GetPlan
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
+from rclpy.task import Future
+from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
-from mdp_planner.core.global_planner import GRAPHS, GlobalPlanner, PlanSettings
-from mdp_planner.core.occupancy import OccupancyGrid
+from mdp_planner.core.global_planner import GRAPHS, GlobalPlanner, Plan, PlanSettings
+from mdp_planner.core.occupancy import MAX_CELLS, OccupancyGrid
 from mdp_planner.core.roadmap import Roadmap
 from mdp_planner.core.search import ALGORITHMS
 from mdp_planner.core.smoothing import METHODS
+from mdp_planner.nodes import localization
 from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_grid, path_to_msg,
-                                           pose_xy_yaw)
+                                           quaternion_to_yaw)
+from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
 from mdp_planner.nodes.spin import spin_node
+from mdp_planner.nodes.validation import (DropLog, check_frame, check_occupancy_grid,
+                                          check_pose_stamped,
+                                          check_pose_with_covariance_stamped,
+                                          check_roadmap_markers)
 from mdp_planner.package_paths import DEFAULT_START_POSE
+
+START_GRACE = 2.0  # [s wall] a goal waits this long after start-up for the first robot pose
 
 
 def _check_start(value):
@@ -52,9 +71,13 @@ PARAMS = [
           high=5.0),
     Param('allow_unknown', False, 'Let plans cross unknown cells'),
     Param('goal_tolerance', 0.25, 'A start or goal in an obstacle moves to the nearest free '
-          'point within this distance [m], else it is rejected', low=0.0, high=10.0),
+          'point within this distance [m], else it is rejected (get_plan: the request\'s '
+          'tolerance, capped at this)', low=0.0, high=10.0),
     Param('frame_id', 'map', 'The map frame: goals must be given in it, plans are in it',
-          check=lambda v: None if v.strip() else 'must not be empty'),
+          check=check_frame),
+    Param('max_map_cells', MAX_CELLS, 'Most cells a map or keepout mask message may have; '
+          'a larger one is dropped (as map_node\'s max_map_cells bounds its files)',
+          low=1, high=2**40),
     Param('connect_k', 10, 'Roadmap nodes the start and the goal each connect to',
           low=1, high=100),
     Param('keepout_weight', 1.0, 'Extra cost per metre in a graded keepout cell, per unit '
@@ -69,10 +92,22 @@ PARAMS = [
     Param('pso_c2', 1.49618, 'PSO social weight c2', low=0.0, high=4.0),
     Param('seed', 0, 'Random seed of the PSO smoothing', low=0, high=2**31 - 1),
     Param('start', list(DEFAULT_START_POSE), 'Start pose [x, y, yaw] (m, m, rad) used while '
-          'no odom and no initialpose has arrived', check=_check_start),
+          'no map-frame robot pose and no initialpose has arrived', check=_check_start),
+    *localization.PARAMS,
 ]
 SETTINGS = {f.name for f in fields(PlanSettings)}
-START_GRACE = 2.0  # [s wall] a goal waits this long after start-up for the first odometry
+
+
+def xy_yaw(pose):
+    """``(x, y, yaw)`` [m, m, rad] of a Pose that passed validation.
+
+    The quaternion is normalised first (validation lets a norm 1 +- 0.01 through): the
+    yaw formula holds for unit quaternions only.
+    """
+    q = pose.orientation
+    n = math.hypot(q.x, q.y, q.z, q.w)
+    unit = Quaternion(x=q.x / n, y=q.y / n, z=q.z / n, w=q.w / n)
+    return pose.position.x, pose.position.y, quaternion_to_yaw(unit)
 
 
 def _decimal_resolution(grid: OccupancyGrid) -> OccupancyGrid:
@@ -89,16 +124,69 @@ def _decimal_resolution(grid: OccupancyGrid) -> OccupancyGrid:
     return OccupancyGrid(grid.data, res, grid.origin)
 
 
-class PlannerNode(Node):
-    """Plan from the robot to each goal and publish the plan (latched).
+@dataclass
+class PlanRequest:
+    """One plan to make, checked: goal (x, y, yaw) [m, m, rad] in the map frame.
 
-    The start is ``odom`` (else ``initialpose``, else the ``start`` parameter). Every goal
+    ``start`` (x, y) [m], or None for the robot's pose; ``tolerance`` [m] is the goal's
+    snap radius (None: ``goal_tolerance``); a request still queued at ``deadline``
+    [s, time.monotonic()] is answered with code ``timeout``; ``source`` names the caller.
+    """
+
+    goal: tuple
+    start: Optional[tuple] = None
+    tolerance: Optional[float] = None
+    deadline: float = math.inf
+    source: str = 'get_plan'
+    future: Future = field(default_factory=Future)
+
+
+@dataclass
+class PlanOutcome:
+    """What a request got: ``path`` (empty on failure), ``error`` and ``code`` as in Plan.
+
+    ``code`` is '' on success, else one of global_planner.ERROR_CODES (Nav2's
+    ComputePathToPose error names in lower case); ``planning_time`` [s].
+    """
+
+    path: Path
+    plan: Optional[Plan] = None
+    error: str = ''
+    code: str = ''
+    planning_time: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        """True when ``path`` is a plan."""
+        return not self.code
+
+
+@dataclass
+class _Goal:
+    """A goal_pose message, checked where it arrived: (x, y, yaw) or why it is refused."""
+
+    xy_yaw: tuple
+    error: str = ''
+
+
+class PlannerNode(Node):
+    """Plan from the robot to each goal and publish the plan (latched); plan on request.
+
+    The start is the robot's map-frame pose (else ``initialpose``, else the ``start``
+    parameter); an odometry pose is never taken for it. Every goal
     is attached to the roadmap, searched (``algorithm``), optionally smoothed
     (``smoothing``); each pose faces along the path, the last one carries the goal's
-    orientation. A new goal, map, roadmap, keepout mask or parameter set replans; an
-    identical plan is never published twice. Bad input (outside the map, in an obstacle
-    beyond ``goal_tolerance``, unreachable, NaN, wrong frame) logs an error and publishes
-    an empty Path. Until a roadmap arrives it plans on the 8-connected grid.
+    orientation. Every goal gets a plan published, unless a newer goal arrives before
+    the worker reaches it: that older goal is superseded (logged at info, counted in
+    ``goals_superseded``) and only the newest is planned. A new map, roadmap, keepout mask
+    or parameter set replans the current goal, published only when the plan changes.
+    A goal that cannot be planned (outside the map, in an obstacle beyond
+    ``goal_tolerance``, unreachable, NaN, wrong frame) logs an error and publishes an
+    empty Path. Until a roadmap arrives it plans on the 8-connected grid.
+
+    ``get_plan`` plans from the request's start to its goal without touching ``plan``;
+    :meth:`request_plan` is the same planning call for any other server (a Nav2
+    ComputePathToPose action).
     """
 
     def __init__(self, **kwargs):
@@ -106,16 +194,32 @@ class PlannerNode(Node):
         self.planner = GlobalPlanner()
         self._cond = threading.Condition()
         self._inbox = {}            # latest unprocessed map / roadmap / keepout messages
-        self._goal = None           # latest goal message
-        self._goal_new = False
+        self._goal = None           # latest _Goal
+        self._goal_seq = 0          # goals received
+        self._goal_taken = 0        # goals the worker has seen
+        self._goal_waiting = False  # the current goal waits for a map or a robot pose
+        self._requests = []         # queued PlanRequests, answered first come first served
         self._replan = False
         self._stop = False
-        self._odom = None           # (x, y, yaw) from odom
+        self._pose_seen = False     # the map-frame robot pose has been there
         self._initial = None        # (x, y, yaw) from initialpose
-        self._last_key = None       # what was last published, to skip identical plans
+        self._last_key = None       # what was last published, to skip identical replans
+        # Not self.get_logger() itself: resolved at each drop, so a replaced logger hears it.
+        self._drops = DropLog(SimpleNamespace(warning=lambda m: self.get_logger().warning(m)))
+        self._grace = None          # the one timer that replans when START_GRACE is over
         self.plans_published = 0
+        self.goals_superseded = 0
+        self.dropped = Counter()    # messages dropped at the boundary, per topic
         self.last_plan = None       # the core Plan behind the last publication
         self.params = ParameterSet(self, PARAMS, on_change=self._on_params)
+        self.localization = MapPose(self, self.params, self._drop)
+        # The worker triggers this after answering a request: it wakes the executor, which
+        # then resumes the service coroutine awaiting the answer. Both in a reentrant group:
+        # in the default (mutually exclusive) one a waiting coroutine would hold back every
+        # other callback of the node, this guard condition included.
+        self._requests_group = ReentrantCallbackGroup()
+        self._answered = self.create_guard_condition(lambda: None,
+                                                     callback_group=self._requests_group)
         self.plan_pub = self.create_publisher(Path, 'plan', LATCHED)
         self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
         self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED)
@@ -125,9 +229,16 @@ class PlannerNode(Node):
         self.create_subscription(PoseWithCovarianceStamped, 'initialpose',
                                  self.initialpose_callback, RELIABLE)
         self.create_subscription(PoseStamped, 'goal_pose', self.goal_callback, RELIABLE)
+        self.create_service(GetPlan, 'get_plan', self.get_plan_callback,
+                            callback_group=self._requests_group)
         self._started = time.monotonic()
         self._worker = threading.Thread(target=self._run, name='planner', daemon=True)
         self._worker.start()
+
+    def _drop(self, topic: str, reason: str):
+        """Count a message dropped at the boundary; one throttled line per topic and cause."""
+        self.dropped[topic] += 1
+        self._drops.drop(topic, reason)
 
     # ------------------------------------------------------------------ callbacks
     def _post(self, **items):
@@ -140,36 +251,100 @@ class PlannerNode(Node):
             self._cond.notify()
 
     def map_callback(self, msg):
-        """A new map (converted in the worker)."""
+        """A new map (checked and converted in the worker)."""
         self._post(map=msg)
 
     def roadmap_callback(self, msg):
-        """A new roadmap marker array."""
+        """A new roadmap marker array (checked and converted in the worker)."""
         self._post(roadmap=msg)
 
     def keepout_callback(self, msg):
-        """A new keepout-filter mask."""
+        """A new keepout-filter mask (checked and converted in the worker)."""
         self._post(keepout=msg)
 
     def odom_callback(self, msg):
-        """Remember the robot pose (odom is taken to coincide with the map frame)."""
-        first = self._odom is None
-        self._odom = pose_xy_yaw(msg.pose.pose)
-        if first and self._goal is not None:
-            self._post(_replan=True)  # a goal held for the robot's pose
+        """Odometry moves the map pose on; its own pose (frame odom) is never the start.
+
+        A message that is not finite or not in the odom frame is dropped.
+        """
+        error = self.localization.odometry(msg)
+        if error:
+            self._drop('odom', f'{error}; keeping the last good pose')
+            return
+        if not self._pose_seen and self.localization.pose() is not None:
+            self._pose_seen = True
+            if self._goal is not None:
+                self._post(_replan=True)  # a goal held for the robot's pose
 
     def initialpose_callback(self, msg):
-        """Remember an RViz initial pose as the start (used while no odom arrives)."""
-        frame = self.params['frame_id']
-        if msg.header.frame_id != frame:
-            self.get_logger().error(f'ignoring initialpose in frame "{msg.header.frame_id}":'
-                                    f' it must be in "{frame}"')
+        """Remember an RViz initial pose as the start (used while no robot pose is known)."""
+        error = check_pose_with_covariance_stamped(msg, self.params['frame_id'])
+        if error:
+            self._drop('initialpose', f'{error}; keeping the last good pose')
             return
-        self._initial = pose_xy_yaw(msg.pose.pose)
+        self._initial = xy_yaw(msg.pose.pose)
 
     def goal_callback(self, msg):
-        """A new goal: plan to it."""
-        self._post(_goal=msg, _goal_new=True)
+        """A new goal: plan to it (it supersedes a goal the worker has not reached)."""
+        error = check_pose_stamped(msg, self.params['frame_id'])
+        goal = _Goal(() if error else xy_yaw(msg.pose), error or '')
+        with self._cond:
+            self._goal = goal
+            self._goal_seq += 1
+            self._cond.notify()
+
+    def request_plan(self, goal: PoseStamped, start: Optional[PoseStamped] = None,
+                     tolerance: Optional[float] = None, timeout: Optional[float] = None,
+                     source: str = 'get_plan') -> Future:
+        """Queue a plan from ``start`` (None: the robot's pose) to ``goal``; a Future.
+
+        The planning call behind ``get_plan``, meant for any other server as well (a Nav2
+        ComputePathToPose action: ``start=None`` when ``use_start`` is false). Poses must
+        be in the map frame (an empty frame_id counts as the map frame) and finite.
+        ``tolerance`` [m] is how far a goal in an obstacle may move to free space, capped
+        at ``goal_tolerance`` (None: ``goal_tolerance``). The Future's result is a
+        :class:`PlanOutcome`; it completes from the worker thread and wakes this node's
+        executor, so ``await`` it in a coroutine callback (or poll ``done()``), never
+        block on it in a callback. ``timeout`` [s]: answer 'timeout' if still queued then;
+        ``source`` names the caller in log lines.
+        """
+        frame = self.params['frame_id']
+        error, what = None, 'tolerance'
+        for what, msg in (('goal', goal), ('start', start)):
+            if msg is not None:
+                # An empty frame_id is the map frame (GetPlan's convention).
+                error = check_pose_stamped(msg if msg.header.frame_id else PoseStamped(
+                    header=Header(frame_id=frame), pose=msg.pose), frame)
+                if error:
+                    break
+        if not error and tolerance is not None and not (math.isfinite(tolerance)
+                                                        and tolerance >= 0.0):
+            what, error = 'tolerance', f'not a finite distance >= 0 m: {tolerance}'
+        request = PlanRequest(
+            goal=() if error else xy_yaw(goal.pose),
+            start=None if error or start is None else xy_yaw(start.pose)[:2],
+            tolerance=tolerance,
+            deadline=math.inf if timeout is None else time.monotonic() + timeout,
+            source=source)
+        if error:
+            code = 'tf_error' if 'frame' in error else 'unknown'
+            self._drop(f'{source} {what}', f'{error}; answering an empty plan')
+            request.future.set_result(PlanOutcome(self._path(()), error=f'{what}: {error}',
+                                                  code=code))
+            return request.future
+        with self._cond:
+            self._requests.append(request)
+            self._cond.notify()
+        return request.future
+
+    async def get_plan_callback(self, request, response):
+        """nav_msgs/srv/GetPlan: a plan from ``start`` to ``goal``, empty on failure.
+
+        Answered by the worker while the executor keeps spinning (this coroutine waits).
+        """
+        outcome = await self.request_plan(request.goal, request.start, request.tolerance)
+        response.plan = outcome.path
+        return response
 
     def _on_params(self, names):
         self._post(_replan=True)
@@ -178,33 +353,53 @@ class PlannerNode(Node):
     def _run(self):
         while True:
             with self._cond:
-                while not (self._stop or self._inbox or self._goal_new or self._replan):
+                while not (self._stop or self._inbox or self._requests or self._replan
+                           or self._goal_seq != self._goal_taken):
                     self._cond.wait()
                 if self._stop:
-                    return
+                    break
                 inbox, self._inbox = self._inbox, {}
-                goal, goal_new = self._goal, self._goal_new
+                requests, self._requests = self._requests, []
+                goal = self._goal
+                fresh = self._goal_seq - self._goal_taken
+                self._goal_taken = self._goal_seq
                 replan = self._replan or bool(inbox)
-                self._goal_new = self._replan = False
+                self._replan = False
             try:
                 self._apply(inbox)
                 # Inflate the map and re-check the roadmap as soon as they arrive, not when
                 # the first goal does.
                 self.planner.prepare(self._settings())
-                if goal is not None and (goal_new or replan):
-                    self._plan(goal)
             except Exception as exc:  # the worker must survive anything
-                self.get_logger().error(f'planning failed: {type(exc).__name__}: {exc}')
-                self._publish(np.zeros((0, 2)), None)
+                self.get_logger().error(f'preparing the map failed: {type(exc).__name__}: '
+                                        f'{exc}')
+            for request in requests:
+                self._answer(request)
+            if goal is not None and (fresh or replan):
+                self._superseded(fresh - 1 + (fresh > 0 and self._goal_waiting))
+                try:
+                    self._plan_goal(goal, fresh > 0)
+                except Exception as exc:  # the worker must survive anything
+                    self.get_logger().error(f'planning failed: {type(exc).__name__}: {exc}')
+                    self._publish(np.zeros((0, 2)), None, force=fresh > 0)
+        with self._cond:
+            requests, self._requests = self._requests, []
+        for request in requests:
+            request.future.set_result(PlanOutcome(self._path(()), code='unknown',
+                                                  error='planner_node is shutting down'))
+
+    def _superseded(self, count: int):
+        if count > 0:
+            self.goals_superseded += count
+            self.get_logger().info(f'{count} goal(s) superseded by a newer goal before they '
+                                   f'were planned: planning only the newest')
 
     def _apply(self, inbox):
+        frame, cells = self.params['frame_id'], self.params['max_map_cells']
         log = self.get_logger()
         if 'map' in inbox:
-            try:
-                grid = _decimal_resolution(msg_to_grid(inbox['map']))
-            except ValueError as exc:
-                log.error(f'ignoring malformed map: {exc}')
-            else:
+            grid = self._grid('map', inbox['map'], frame, cells)
+            if grid is not None:
                 self.planner.set_map(grid)
                 log.info(f'map: {grid.width} x {grid.height} cells at {grid.resolution} m')
         if 'keepout' in inbox:
@@ -213,89 +408,146 @@ class PlannerNode(Node):
                 self.planner.set_keepout(None)
                 log.info('keepout mask cleared')
             else:
-                try:
-                    self.planner.set_keepout(_decimal_resolution(msg_to_grid(msg)))
+                mask = self._grid('keepout_mask', msg, frame, cells)
+                if mask is not None:
+                    self.planner.set_keepout(mask)
                     log.info('keepout mask received')
-                except ValueError as exc:
-                    log.error(f'ignoring malformed keepout mask: {exc}')
         if 'roadmap' in inbox:
-            try:
-                nodes, edges = markers_to_graph(inbox['roadmap'])
-                roadmap = Roadmap.from_graph(nodes, edges)
-            except ValueError as exc:
-                log.error(f'ignoring malformed roadmap: {exc}')
+            msg = inbox['roadmap']
+            error = check_roadmap_markers(msg, frame)
+            if not error:
+                try:
+                    roadmap = Roadmap.from_graph(*markers_to_graph(msg))
+                except ValueError as exc:
+                    error = f'malformed roadmap: {exc}'
+            if error:
+                self._drop('roadmap', error)
             else:
                 self.planner.set_roadmap(roadmap if roadmap.n_nodes else None)
                 log.info(f'roadmap: {roadmap.n_nodes} nodes, {roadmap.n_edges} edges')
+
+    def _grid(self, topic, msg, frame, max_cells) -> Optional[OccupancyGrid]:
+        """The core grid of a checked OccupancyGrid message, or None (dropped, logged)."""
+        error = check_occupancy_grid(msg, frame, max_cells)
+        if not error:
+            try:
+                return _decimal_resolution(msg_to_grid(msg))
+            except ValueError as exc:
+                error = f'malformed grid: {exc}'
+        self._drop(topic, f'{error} (max_map_cells {max_cells})' if 'too large' in error
+                   else error)
+        return None
 
     def _settings(self) -> PlanSettings:
         return PlanSettings(**{k: v for k, v in self.params.values.items() if k in SETTINGS})
 
     def _start(self):
-        if self._odom is not None:
-            return self._odom
+        pose = self.localization.pose()
+        if pose is not None:
+            return tuple(pose[:3])
         if self._initial is not None:
             return self._initial
         return tuple(self.params['start'][:2])
 
-    def _plan(self, goal: PoseStamped):
+    def _compute(self, request: PlanRequest):
+        """Plan ``request`` now: ``(Plan, start, settings, seconds)``; notes logged."""
+        settings = self._settings()
+        start = request.start if request.start is not None else self._start()[:2]
+        tolerance = None
+        if request.tolerance is not None:
+            tolerance = min(request.tolerance, settings.goal_tolerance)
+        t0 = time.perf_counter()
+        plan = self.planner.plan(start, request.goal[:2], settings, goal_tolerance=tolerance)
+        elapsed = time.perf_counter() - t0
+        for note in plan.notes:
+            self.get_logger().warning(note)
+        return plan, start, settings, elapsed
+
+    def _answer(self, request: PlanRequest):
+        """Answer one queued request (its Future) and wake the executor."""
+        try:
+            if time.monotonic() > request.deadline:
+                outcome = PlanOutcome(self._path(()), code='timeout',
+                                      error='the request waited past its timeout')
+            else:
+                plan, _, _, elapsed = self._compute(request)
+                if plan.ok:
+                    outcome = PlanOutcome(self._path(plan.points, request.goal[2]), plan,
+                                          planning_time=elapsed)
+                else:
+                    outcome = PlanOutcome(self._path(()), plan, plan.error, plan.code,
+                                          elapsed)
+            if not outcome.ok:
+                self.get_logger().error(f'{request.source}: {outcome.error}; answering an '
+                                        f'empty plan')
+        except Exception as exc:  # the worker must survive anything
+            outcome = PlanOutcome(self._path(()), code='unknown',
+                                  error=f'planning failed: {type(exc).__name__}: {exc}')
+            self.get_logger().error(outcome.error)
+        request.future.set_result(outcome)
+        self._answered.trigger()
+
+    def _plan_goal(self, goal: _Goal, fresh: bool):
+        """Plan to the current goal and publish; ``fresh``: a new goal, always answered."""
         log = self.get_logger()
-        values = dict(self.params.values)
-        frame = values['frame_id']
-        gx, gy, gyaw = pose_xy_yaw(goal.pose)
-        error = ''
-        if goal.header.frame_id != frame:
-            error = (f'goal is in frame "{goal.header.frame_id}", not the map frame '
-                     f'"{frame}"')
-        elif not all(math.isfinite(v) for v in (gx, gy, gyaw)):
-            error = f'goal pose is not finite: ({gx}, {gy}, yaw {gyaw})'
-        if error:
-            log.error(f'rejected goal: {error}; publishing an empty plan')
-            self._publish(np.zeros((0, 2)), None)
+        self._goal_waiting = False
+        if goal.error:
+            if fresh:
+                self._drop('goal_pose', f'{goal.error}; publishing an empty plan')
+                self._publish(np.zeros((0, 2)), None, force=True)
             return
         if self.planner.grid is None:
             # A restarted planner can hear a goal before the latched map: keep the goal and
             # plan when the map arrives, rather than reject it.
             log.info('goal received before the map: planning when the map arrives')
+            self._goal_waiting = True
             return
         wait = START_GRACE - (time.monotonic() - self._started)
-        if self._odom is None and self._initial is None and wait > 0.0:
-            log.info('goal received before odometry: waiting for the robot pose')
-            threading.Timer(wait, self._post, kwargs={'_replan': True}).start()
+        if self.localization.pose() is None and self._initial is None and wait > 0.0:
+            log.info('goal received before the robot pose: waiting for it')
+            self._goal_waiting = True
+            if self._grace is None:
+                self._grace = threading.Timer(wait, self._post, kwargs={'_replan': True})
+                self._grace.daemon = True
+                self._grace.start()
             return
-        settings = self._settings()
-        start = self._start()
-        t0 = time.perf_counter()
-        plan = self.planner.plan(start[:2], (gx, gy), settings)
-        elapsed = (time.perf_counter() - t0) * 1000.0
-        for note in plan.notes:
-            log.warning(note)
+        plan, start, settings, elapsed = self._compute(PlanRequest(goal.xy_yaw))
+        gx, gy, gyaw = goal.xy_yaw
         if not plan.ok:
-            log.error(f'no plan from ({start[0]:.3f}, {start[1]:.3f}) to ({gx:.3f}, {gy:.3f}):'
-                      f' {plan.error}; publishing an empty plan')
-            self._publish(np.zeros((0, 2)), None, plan)
+            log.error(f'no plan from ({start[0]:.3f}, {start[1]:.3f}) to ({gx:.3f}, '
+                      f'{gy:.3f}): {plan.error}; publishing an empty plan')
+            self._publish(np.zeros((0, 2)), None, plan, force=fresh)
             return
-        if self._publish(plan.points, gyaw, plan):
+        if self._publish(plan.points, gyaw, plan, force=fresh):
             log.info(f'plan: {len(plan.points)} poses, {plan.length:.2f} m on the {plan.graph} '
                      f'({settings.algorithm}, smoothing {settings.smoothing}) in '
-                     f'{elapsed:.1f} ms')
+                     f'{elapsed * 1e3:.1f} ms')
 
-    def _publish(self, points, final_yaw, plan=None) -> bool:
-        """Publish unless identical to the last plan; True when published."""
+    def _path(self, points, final_yaw=None) -> Path:
+        return path_to_msg(np.asarray(points, dtype=np.float64).reshape(-1, 2),
+                           self.params['frame_id'], self.get_clock().now().to_msg(),
+                           final_yaw=final_yaw)
+
+    def _publish(self, points, final_yaw, plan=None, force=False) -> bool:
+        """Publish unless identical to the last plan and not ``force``; True when published.
+
+        A new goal always gets an answer (``force``); a replan that changes nothing does
+        not repeat itself.
+        """
         frame = self.params['frame_id']
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         key = (frame, pts.tobytes(), None if final_yaw is None else float(final_yaw))
-        if key == self._last_key:
+        if key == self._last_key and not force:
             return False
-        msg = path_to_msg(pts, frame, self.get_clock().now().to_msg(),
-                          final_yaw=final_yaw)
-        self.plan_pub.publish(msg)
+        self.plan_pub.publish(self._path(pts, final_yaw))
         self._last_key = key
         self.last_plan = plan
         self.plans_published += 1
         return True
 
     def destroy_node(self):
+        if self._grace is not None:
+            self._grace.cancel()
         with self._cond:
             self._stop = True
             self._cond.notify()
