@@ -22,7 +22,8 @@ from rosbags.typesys import Stores, get_typestore
 # foxglove-sdk 0.30 speaks 'foxglove.sdk.v1' (it answers 400 to the older
 # 'foxglove.websocket.v1'); the Foxglove app offers both.
 SUBPROTOCOL = 'foxglove.sdk.v1'
-STACK_TOPICS = {'/map', '/roadmap', '/plan', '/route', '/odom', '/scan', '/edge_beliefs'}
+STACK_TOPICS = {'/map', '/roadmap', '/plan', '/route', '/odom', '/scan', '/edge_beliefs',
+                '/tf', '/tf_static', '/amcl_pose'}
 
 
 def free_port():
@@ -75,10 +76,19 @@ def test_client_gets_advertisements_and_messages(live_stack):
             if msg['op'] == 'serverInfo':
                 info = msg
             elif msg['op'] == 'advertise':
-                channels.update({c['topic']: c for c in msg['channels']})
+                for c in msg['channels']:
+                    channels.setdefault(c['topic'], {})[c['id']] = c
+            elif msg['op'] == 'unadvertise':
+                for ids in channels.values():
+                    for i in msg['channelIds']:
+                        ids.pop(i, None)
+        channels = {topic: ids for topic, ids in channels.items() if ids}
     assert info is not None
     assert STACK_TOPICS <= set(channels), sorted(channels)
-    odom, grid = channels['/odom'], channels['/map']
+    # The stack's own TF, one channel each (no tf derived from odom beside it).
+    (tf,), (tf_static,) = channels['/tf'].values(), channels['/tf_static'].values()
+    assert tf['schemaName'] == tf_static['schemaName'] == 'tf2_msgs/msg/TFMessage'
+    (odom,), (grid,) = channels['/odom'].values(), channels['/map'].values()
     assert odom['encoding'] == 'cdr' and odom['schemaEncoding'] == 'ros2msg'
     assert odom['schemaName'] == 'nav_msgs/msg/Odometry'
     assert 'MSG: geometry_msgs/Pose' in odom['schema']
@@ -97,8 +107,9 @@ def test_client_gets_advertisements_and_messages(live_stack):
             got.setdefault(sub_id, []).append(frame[13:])
     ws.close()
     pose = store.deserialize_cdr(got[1][-1], 'nav_msgs/msg/Odometry')
-    assert pose.header.frame_id == 'map'
-    assert pose.pose.pose.position.x == pytest.approx(-2.0, abs=0.3)
+    # REP 105: odometry in odom, from zero where the robot stands (at (-2, -0.5) on the map).
+    assert pose.header.frame_id == 'odom'
+    assert pose.pose.pose.position.x == pytest.approx(0.0, abs=0.3)
     # The map is latched: it was published before this client subscribed.
     grid_msg = store.deserialize_cdr(got[2][0], 'nav_msgs/msg/OccupancyGrid')
     assert (grid_msg.info.width, grid_msg.info.height) == (384, 384)

@@ -4,8 +4,10 @@ Serves the Foxglove WebSocket protocol (subprotocol ``foxglove.sdk.v1``) with fo
 each topic of the stack is a channel of raw CDR with its ROS 2 message definition
 (``ros2msg``), exactly the bytes published. The server announces sim time (``clock``) so
 the app's timeline follows the stack, resends latched topics (map, roadmap, plan) to a
-client that subscribes late, and, while the stack publishes no ``tf``, derives one from
-``odom`` (map -> base frame -> scan frame) so the 3D panel places the robot and its scan.
+client that subscribes late, and shows the stack's own ``/tf`` and ``/tf_static``
+(sim_node's REP 105 tree, map -> odom -> base_link -> base_scan). Only while no ``/tf`` is
+published (tf2_msgs missing) does it derive one from ``odom`` (odom frame -> base frame ->
+scan frame), so the 3D panel still places the robot and its scan.
 
 Connect: open Foxglove, "Open connection", Foxglove WebSocket, ``ws://localhost:8765``;
 then import ``config/foxglove_layout.json`` (Layouts -> Import from file).
@@ -63,7 +65,10 @@ class FoxgloveSink:
         with self.lock:
             self.channels[topic] = (channel, msgtype, latched)
             if topic == '/tf':
-                self.tf_channel = None   # the stack's own tf wins over the derived one
+                # The stack's own tf wins: the derived channel goes (unadvertised).
+                if self.tf_channel is not None:
+                    self.tf_channel.close()
+                self.tf_channel = None
             elif topic.endswith('odom') and self.tf_channel is None and '/tf' not in \
                     self.channels:
                 self.tf_channel = FrameTransformsChannel('/tf', context=self.context)
@@ -80,21 +85,22 @@ class FoxgloveSink:
         if msgtype == 'rosgraph_msgs/msg/Clock' and t_ns - self.last_time >= TIME_PERIOD_NS:
             self.last_time = t_ns
             self.server.broadcast_time(int(t_ns))
-        elif msgtype == 'nav_msgs/msg/Odometry' and self.tf_channel is not None \
-                and self.tf_channel.has_sinks():
-            self.tf_channel.log(self._odom_tf(data, msgtype), log_time=int(t_ns))
+        elif msgtype == 'nav_msgs/msg/Odometry':
+            derived = self.tf_channel  # one read: add_topic may close it meanwhile
+            if derived is not None and derived.has_sinks():
+                derived.log(self._odom_tf(data, msgtype), log_time=int(t_ns))
 
     def _odom_tf(self, data, msgtype) -> FrameTransforms:
-        """Transforms map -> base frame from an odometry message, and base -> scan.
+        """Transforms odom frame -> base frame from an odometry message, and base -> scan.
 
         The lidar sits at the robot's centre in the sim.
         """
         msg = self.types.deserialize_cdr(data, msgtype)
         stamp = Timestamp(msg.header.stamp.sec, msg.header.stamp.nanosec)
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
-        base = msg.child_frame_id or 'base_footprint'
+        base = msg.child_frame_id or 'base_link'
         return FrameTransforms(transforms=[
-            FrameTransform(timestamp=stamp, parent_frame_id=msg.header.frame_id or 'map',
+            FrameTransform(timestamp=stamp, parent_frame_id=msg.header.frame_id or 'odom',
                            child_frame_id=base, translation=Vector3(x=p.x, y=p.y, z=p.z),
                            rotation=Quaternion(x=q.x, y=q.y, z=q.z, w=q.w)),
             FrameTransform(timestamp=stamp, parent_frame_id=base, child_frame_id=SCAN_FRAME,
