@@ -267,8 +267,8 @@ class OccupancyGrid:
         cells = self.world_to_cell(p)
         ok = self.in_bounds(cells) & np.isfinite(p).all(axis=1)
         out = np.zeros(len(p), dtype=bool)
-        free = self.free_mask(allow_unknown)
-        out[ok] = free[cells[ok, 1], cells[ok, 0]]
+        # Index the cached mask: free_mask() would build a whole-map array on every call.
+        out[ok] = ~self.blocked(allow_unknown)[cells[ok, 1], cells[ok, 0]]
         return out
 
     def segments_free(self, p, q, allow_unknown: bool = False) -> np.ndarray:
