@@ -5,8 +5,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from mdp_planner.core.mdp import value_iteration
-from mdp_planner.core.qlearning import QLearning, linear_schedule, toy_text_mdp
+from mdp_planner.core import qlearning
+from mdp_planner.core.mdp import q_from_v, value_iteration
+from mdp_planner.core.qlearning import BatchQLearning, QLearning, linear_schedule, toy_text_mdp
 from mdp_planner.core.roadmap import Roadmap
 from mdp_planner.core.route_mdp import RouteEnv, RouteMDP
 
@@ -208,3 +209,43 @@ def test_q_learning_on_a_route_env_finds_the_mdp_policy():
     np.testing.assert_array_equal(learned, route.most_likely_route(0))
     np.testing.assert_array_equal(learned, [0, 2, 3])
     assert -agent.q_table[0].max() == pytest.approx(route.expected_time(0), rel=0.05)
+
+
+def test_batch_q_learning_learns_the_mdp_values_on_a_route_env():
+    rm = two_route_roadmap()
+    success = np.full(rm.n_edges, 0.9)
+    e = int(np.flatnonzero((rm.edges == [1, 3]).all(axis=1))[0])
+    success[e] = 0.3                       # the short road is often blocked
+    route = RouteMDP(rm, 3, success=success, nominal_speed=1.0, failure_cost=5.0)
+    route.solve(tol=1e-9)
+    env = RouteEnv(route, start=0)
+    # Warm start from the model without the evidence: every edge at 0.9.
+    agent = BatchQLearning(env, n_envs=64, learning_rate=0.05, gamma=1.0,
+                           q_init=route.retry_q(np.full(rm.n_edges, 0.9)), seed=0)
+    assert route.most_likely_route(0, policy=agent.greedy_policy()).tolist() == [0, 1, 3]
+    agent.learn(20_000)
+    assert agent.num_timesteps == 20_032 and agent.num_episodes > 1000   # whole batches
+    assert route.most_likely_route(0, policy=agent.greedy_policy()).tolist() == [0, 2, 3]
+    # The values acted on are near value iteration's (the env's noise averages out); the
+    # blocked road, rarely tried once found worse, is learned to be worse than the detour.
+    assert route.action_mask[np.arange(4), agent.greedy_policy()].all()
+    np.testing.assert_allclose(agent.q_table[:3].max(axis=1), route.V[:3], rtol=0.02)
+    q_star = q_from_v(route.mdp, route.state_V)
+    short = route.neighbor_edge[1] == e
+    assert agent.q_table[1, short][0] < agent.q_table[1, ~short & route.action_mask[1]].max()
+    assert q_star[1, short][0] <= agent.q_table[1, short][0]
+
+
+def test_episode_returns_are_bounded(monkeypatch):
+    monkeypatch.setattr(qlearning, 'MAX_EPISODE_RETURNS', 50)
+    env = gym.make('FrozenLake-v1', is_slippery=False)
+    agent = QLearning(env, learning_rate=1.0, gamma=0.9, exploration_initial_eps=1.0,
+                      exploration_final_eps=1.0, seed=0)
+    agent.learn(5000)
+    assert agent.num_episodes > 200
+    assert 50 <= len(agent.episode_returns) <= 100
+    # The batch learner keeps the latest ones too.
+    route = RouteMDP(two_route_roadmap(), 3, nominal_speed=1.0)
+    agent = BatchQLearning(RouteEnv(route, start=0), n_envs=16, seed=0)
+    agent.learn(2000)
+    assert agent.num_episodes > 200 and len(agent.episode_returns) == 50

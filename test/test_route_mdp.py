@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from mdp_planner.core.mdp import q_from_v
 from mdp_planner.core.roadmap import Roadmap
 from mdp_planner.core.route_mdp import RouteChooser, RouteEnv, RouteMDP, should_switch
 
@@ -312,3 +313,47 @@ def test_a_new_plan_crossing_a_doubted_edge_takes_the_faster_route_outright():
     elsewhere[(rm.edges == [0, 2]).all(axis=1)] = True
     chooser.reset()
     np.testing.assert_array_equal(chooser.update(mdp, 0, doubted=elsewhere), [0, 1, 3])
+
+
+def test_retry_q_is_the_exact_q_when_no_failure_lasts():
+    rm = geometric_roadmap(n=120, seed=2)
+    rng = np.random.default_rng(2)
+    p = rng.uniform(0.3, 1.0, rm.n_edges)
+    route = RouteMDP(rm, 7, success=p, failure_cost=4.0)
+    route.solve(tol=1e-10)
+    q = route.retry_q(p)
+    q_star = np.where(route.action_mask, q_from_v(route.mdp, route.state_V), -np.inf)
+    ok = route.reachable
+    np.testing.assert_allclose(q[ok], q_star[ok], atol=1e-6)
+    # With persistent failures its rows go to the extra states, from their nodes.
+    lasting = RouteMDP(rm, 7, success=p, failure_cost=4.0, persistent=0.5)
+    q = lasting.retry_q(p)
+    assert q.shape == lasting.action_mask.shape
+    extra = lasting.state_node[rm.n_nodes:]
+    mask = lasting.action_mask[rm.n_nodes:]
+    np.testing.assert_array_equal(q[rm.n_nodes:][mask], route.retry_q(p)[extra][mask])
+
+
+def test_a_batch_of_env_steps_matches_step():
+    rm = geometric_roadmap(n=60, seed=3)
+    route = RouteMDP(rm, 0, success=0.6, failure_cost=3.0, persistent=0.5)
+    env = RouteEnv(route, start=5)
+    rng = np.random.default_rng(0)
+    s = env.reset_batch(4000, rng)
+    assert (s == 5).all()
+    a = np.argmax(route.action_mask[s], axis=1)
+    nxt, reward, terminated = env.step_batch(s, a, rng)
+    v, e = route.neighbors[5, a[0]], route.neighbor_edge[5, a[0]]
+    through = nxt == v
+    lasting = nxt == route.extra_state[5, a[0]]
+    assert (through | lasting | (nxt == 5)).all()
+    # Through with p, a failure that lasts with (1 - p) w, a retry otherwise.
+    assert through.mean() == pytest.approx(0.6, abs=0.03)
+    assert lasting.mean() == pytest.approx(0.2, abs=0.03)
+    np.testing.assert_allclose(reward[through], -route.edge_time[e])
+    np.testing.assert_allclose(reward[~through], -3.0)
+    assert (terminated == (nxt == 0)).all()
+    # One robot through step(): the same dynamics.
+    env.reset(seed=1)
+    state, r, term, trunc, _ = env.step(a[0])
+    assert state in (v, 5, route.extra_state[5, a[0]]) and r in (-route.edge_time[e], -3.0)

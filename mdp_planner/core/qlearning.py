@@ -15,6 +15,7 @@ from typing import Callable, Optional, Union
 import numpy as np
 
 Schedule = Union[float, Callable[[float], float]]
+MAX_EPISODE_RETURNS = 10_000   # episode_returns keeps the latest this many
 
 
 def _as_schedule(value: Schedule) -> Callable[[float], float]:
@@ -239,6 +240,8 @@ class QLearning:
             if done:
                 self.num_episodes += 1
                 self.episode_returns.append(self._episode_return)
+                if len(self.episode_returns) > 2 * MAX_EPISODE_RETURNS:
+                    del self.episode_returns[:-MAX_EPISODE_RETURNS]
                 self._episode_return = 0.0
                 if bar is not None:
                     bar.set_postfix(episodes=self.num_episodes, refresh=False)
@@ -361,6 +364,99 @@ class QLearning:
     def greedy_policy(self) -> np.ndarray:
         """(S,) greedy action per state."""
         return self.q_table.argmax(axis=1)
+
+
+class BatchQLearning(QLearning):
+    """Tabular Q-learning from ``n_envs`` robots driving one env's dynamics side by side.
+
+    Every step each robot takes an epsilon-greedy action in its own episode (episodes
+    start where ``env.reset_batch`` puts them and start again on termination or after
+    ``env.max_episode_steps``), and the batch of transitions updates the table by
+    Watkins' rule, repeats of one (s, a) averaged first: parallel one-step Q-learning
+    (Mnih et al. 2016), vectorised instead of threaded. Within a call to :meth:`learn` a
+    pair's step size decays harmonically, ``alpha / (1 + alpha (n - 1))`` at its n-th
+    update: the table the call starts from weighs as ``1 / alpha - 1`` samples, and the
+    noise of a stochastic env averages out instead of staying at the scale of ``alpha``.
+
+    The env provides ``reset_batch(n, rng)`` and ``step_batch(states, actions, rng)``
+    (:class:`~mdp_planner.core.route_mdp.RouteEnv` does); ``total_timesteps`` counts the
+    transitions of all robots, as SB3 counts a vectorised env's steps. Each call to
+    :meth:`learn` starts new episodes. Other parameters are :class:`QLearning`'s (no
+    Dyna planning).
+    """
+
+    n_envs = 256          # robots (a loaded agent keeps the default)
+
+    def __init__(self, env, n_envs: int = 256, learning_rate: Schedule = 0.02,
+                 gamma: float = 0.99, exploration_initial_eps: float = 0.3,
+                 exploration_final_eps: float = 0.05, exploration_fraction: float = 0.5,
+                 q_init=0.0, seed: Optional[int] = None):
+        super().__init__(env, learning_rate=learning_rate, gamma=gamma,
+                         exploration_initial_eps=exploration_initial_eps,
+                         exploration_final_eps=exploration_final_eps,
+                         exploration_fraction=exploration_fraction, q_init=q_init, seed=seed)
+        if int(n_envs) < 1:
+            raise ValueError(f'n_envs must be >= 1, got {n_envs}')
+        self.n_envs = int(n_envs)
+
+    def learn(self, total_timesteps: int, callback=None, progress_bar: bool = False,
+              reset_num_timesteps: bool = True, log_interval: int = 100):
+        """Train on about ``total_timesteps`` transitions (whole batches); returns ``self``.
+
+        ``callback(locals_, globals_)`` is called after every batch; False stops training.
+        """
+        env = self.env
+        if env is None or self.learning_rate is None:
+            raise ValueError('learn needs an env and a learning rate (see QLearning.learn)')
+        if reset_num_timesteps:
+            self.num_timesteps = 0
+        B, A, start = self.n_envs, self.n_actions, self._obs_start
+        rounds = max(1, -(-int(total_timesteps) // B))
+        lr = _as_schedule(self.learning_rate)
+        eps_schedule = linear_schedule(self.exploration_initial_eps,
+                                       self.exploration_final_eps, self.exploration_fraction)
+        limit = getattr(env.unwrapped, 'max_episode_steps', None) or np.iinfo(np.int64).max
+        Q, flat, mask, rng = self.q_table, self.q_table.reshape(-1), self.action_mask, self.rng
+        updates = np.zeros(Q.size)              # per pair, this call
+        bar = _progress(rounds * B) if progress_bar else None
+        s = env.reset_batch(B, rng) - start
+        age, ret = np.zeros(B, dtype=np.int64), np.zeros(B)
+        for k in range(rounds):
+            progress_remaining = 1.0 - k / rounds
+            eps = self.exploration_rate = eps_schedule(progress_remaining)
+            alpha = lr(progress_remaining)
+            a = Q[s].argmax(axis=1)
+            explore = np.flatnonzero(rng.random(B) < eps)
+            if len(explore):
+                a[explore] = np.where(mask[s[explore]], rng.random((len(explore), A)),
+                                      -1.0).argmax(axis=1)
+            s2, reward, terminated = env.step_batch(s + start, a, rng)
+            s2 = np.asarray(s2, dtype=np.int64) - start
+            target = reward + np.where(terminated, 0.0, self.gamma * Q[s2].max(axis=1))
+            pairs, inverse, n = np.unique(s * A + a, return_inverse=True, return_counts=True)
+            before = updates[pairs]
+            updates[pairs] += n
+            # n samples at once: the step of a running mean that has seen `before` of them.
+            step = n * alpha / (1.0 + alpha * (before + n - 1.0))
+            flat[pairs] += step * (np.bincount(inverse, weights=target) / n - flat[pairs])
+            self.num_timesteps += B
+            ret += reward
+            age += 1
+            done = np.flatnonzero(terminated | (age >= limit))
+            if len(done):
+                self.num_episodes += len(done)
+                self.episode_returns.extend(ret[done].tolist())
+                del self.episode_returns[:-MAX_EPISODE_RETURNS]
+                s2[done] = env.reset_batch(len(done), rng) - start
+                age[done], ret[done] = 0, 0.0
+            s = s2
+            if bar is not None:
+                bar.update(B)
+            if callback is not None and not _call(callback, self, locals(), globals()):
+                break
+        if bar is not None:
+            bar.close()
+        return self
 
 
 def _spaces(env):

@@ -194,6 +194,31 @@ class RouteMDP:
         q[~self.reachable] = 0.0
         return np.where(self.action_mask, q[self.state_node], -np.inf)
 
+    def retry_q(self, success) -> np.ndarray:
+        """(S, D) optimal ``Q`` when edges get through with ``success`` (E,), none lasting.
+
+        Then a failed try is back at ``u``, an edge costs ``t + (1 - p) / p * f`` in
+        expectation on the best way (a geometric number of retries), ``V`` is minus the
+        Dijkstra distance under those costs, and ``Q(u, v) = p (-t + V(v)) + (1 - p) (-f
+        + V(u))``: exact for ``gamma == 1``. With the beliefs' prior as ``success`` it
+        is what the model says before any evidence (the Q-learning warm start); an extra
+        state gets its node's row.
+        """
+        rm = self.roadmap
+        p = np.broadcast_to(np.asarray(success, dtype=np.float64), (rm.n_edges,))
+        open_ = p > 0.0
+        cost = self.edge_time + (1.0 - p) / np.where(open_, p, 1.0) * self.failure_cost
+        tree = dijkstra_tree(Graph.from_edges(rm.n_nodes, rm.edges[open_], cost[open_]),
+                             self.goal)
+        V = -np.where(np.isfinite(tree.dist), tree.dist, 0.0)        # [-s]
+        v = np.where(self.neighbors >= 0, self.neighbors, 0)
+        e = np.where(self.neighbor_edge >= 0, self.neighbor_edge, 0)
+        q = p[e] * (-self.edge_time[e] + V[v]) \
+            + (1.0 - p[e]) * (-self.failure_cost[e] + V[:, None])
+        q[self.goal] = 0.0
+        q[~self.reachable] = 0.0
+        return np.where(self.action_mask, q[self.state_node], -np.inf)
+
     # ------------------------------------------------------------------ solving
     def solve(self, method: str = 'value_iteration', tol: float = 1e-6, V0=None,
               max_iter: int = 100_000) -> Solution:
@@ -439,25 +464,42 @@ class RouteEnv(gym.Env):
         self._steps = 0
         return self.state, {}
 
+    def reset_batch(self, n: int, rng) -> np.ndarray:
+        """(n,) episode starts for :meth:`step_batch`, drawn as :meth:`reset` draws one."""
+        if self.start is not None:
+            return np.full(int(n), int(self.start), dtype=np.int64)
+        return rng.choice(self._starts, size=int(n)).astype(np.int64)
+
     def step(self, action):
         """Try to move along neighbour slot ``action``; returns the gymnasium 5-tuple."""
-        r = self.route
-        s, a = self.state, int(action)
-        u = int(r.state_node[s])
         self._steps += 1
-        if not self.action_mask[s, a] or s == r.goal:
-            reward = 0.0 if s == r.goal else -self._invalid_cost
-        else:
-            e = r.neighbor_edge[u, a]
-            x = self.np_random.random()
-            p = r.success[e]
-            if x < p:
-                self.state = int(r.neighbors[u, a])
-                reward = -float(r.edge_time[e])
-            else:
-                if x < p + (1.0 - p) * r.persistent[e]:
-                    self.state = int(r.extra_state[u, a])   # still blocked: go round
-                reward = -float(r.failure_cost[e])
-        terminated = self.state == r.goal
-        truncated = not terminated and self._steps >= self.max_episode_steps
-        return self.state, reward, terminated, truncated, {}
+        s, reward, terminated = self.step_batch(np.array([self.state]),
+                                                np.array([int(action)]), self.np_random)
+        self.state = int(s[0])
+        truncated = not terminated[0] and self._steps >= self.max_episode_steps
+        return self.state, float(reward[0]), bool(terminated[0]), truncated, {}
+
+    def step_batch(self, states, actions, rng) -> tuple:
+        """The env's dynamics for many robots at once, drawing from generator ``rng``.
+
+        ``states`` and ``actions`` (B,): each robot's state and slot; returns ``(next
+        states (B,), rewards (B,) [-s], terminated (B,) bool)``. :meth:`step` is this for
+        one robot; a batch is what :class:`~mdp_planner.core.qlearning.BatchQLearning`
+        learns from.
+        """
+        r = self.route
+        s = np.asarray(states, dtype=np.int64)
+        a = np.asarray(actions, dtype=np.int64)
+        u = r.state_node[s]
+        at_goal = s == r.goal
+        valid = self.action_mask[s, a] & ~at_goal
+        e = np.where(valid, r.neighbor_edge[u, a], 0)
+        x = rng.random(len(s))
+        p = r.success[e]
+        through = valid & (x < p)
+        # A failure that lasts the visit leads to "just found blocked": go round.
+        lasting = valid & ~through & (x < p + (1.0 - p) * r.persistent[e])
+        nxt = np.where(through, r.neighbors[u, a], np.where(lasting, r.extra_state[u, a], s))
+        reward = np.where(valid, -np.where(through, r.edge_time[e], r.failure_cost[e]),
+                          np.where(at_goal, 0.0, -self._invalid_cost))
+        return nxt, reward, nxt == r.goal
