@@ -46,7 +46,7 @@ from mdp_planner.nodes.conversions import grid_to_msg, msg_to_grid, roadmap_to_m
 from mdp_planner.nodes.parameters import Param, ParameterError, ParameterSet
 from mdp_planner.nodes.qos import LATCHED
 from mdp_planner.nodes.spin import spin_node
-from mdp_planner.nodes.validation import DropLog, check_occupancy_grid
+from mdp_planner.nodes.validation import DropLog, check_frame, check_occupancy_grid
 
 FILE_PARAMS = ('yaml_filename', 'keepout_filename')  # a change decodes the files again
 NO_REBUILD = {'max_map_cells', 'load_map_timeout', 'min_rebuild_period'}
@@ -200,8 +200,7 @@ class MapNode(Node):
                   'map: occupied = keep out); empty = none',
                   check=lambda v: self._check_map('keepout_filename', v) if v.strip() else None),
             Param('frame_id', 'map', 'Frame of the published map and roadmap (a map from '
-                  'map_topic must be in it)',
-                  check=lambda v: None if v.strip() else 'must not be empty'),
+                  'map_topic must be in it)', check=check_frame),
             Param('robot_radius', 0.2, 'Robot radius [m] the roadmap inflates obstacles by',
                   low=0.0, high=5.0),
             Param('allow_unknown', False, 'Let the roadmap cross unknown cells'),
