@@ -26,6 +26,12 @@ Three parts, each a table, all written to ``benchmarks/results/decision.json``
    MDP / oracle splits into that floor over the oracle (the cost of not knowing the door)
    and the MDP over the floor (the cost of learning q from what the robot sees). Rows vary
    belief_half_life and blocked_cost; the shipped pair is always among them, marked ``*``.
+   Each runs with the decider's ``solver`` value_iteration and q_learning on the same
+   trials: "vs VI" is q_learning's mean time over value iteration's, "solve ms" the
+   median and slowest re-solve. A second table does the same on the roadmaps the stack
+   builds (tb3_sandbox ~740 nodes, warehouse ~6900): seeded trials with one to three
+   doubted edges a few hops ahead on the plan (some lasting), where both solvers decide
+   once from the same beliefs; each chosen route is timed in value iteration's MDP.
 
 Run: ``.venv/bin/python benchmarks/decision.py [--quick] [--part vi|taxi|routes]``.
 """
@@ -53,6 +59,8 @@ RESULTS = ROOT / 'benchmarks' / 'results'
 sys.path.insert(0, str(ROOT))
 
 from mdp_planner.core.mdp import MDP, policy_iteration, value_iteration  # noqa: E402
+
+SOLVERS = ('value_iteration', 'q_learning')     # part 3 compares these on the same trials
 
 GAMMA, TOL, ACTIONS, SUCCESSORS = 0.95, 1e-6, 4, 5
 PYMDP_MEMORY = 6 * 2**30        # [B] address-space limit of the pymdptoolbox child
@@ -217,14 +225,19 @@ def part_vi(sizes, pymdp_sizes):
     return rows
 
 
-def print_vi(rows):
-    """Print part 1's table."""
-    print('\nValue iteration, random sparse MDPs (A=4, 5 successors, gamma 0.95, tol 1e-6)')
-    head = (f'{"S":>8} | {"ours s":>7} {"it":>4} {"max|V-V*|":>9} {"peak MB":>8} '
-            f'{"RSS MB":>7} {"res-stop s":>10} | {"plain s":>7} {"it":>4} {"max|V-V*|":>9} '
-            f'{"x":>5} | {"pymdptoolbox":<40}')
+def _print_head(title, head):
+    """A table's title, column heads and rule."""
+    print(f'\n{title}')
     print(head)
     print('-' * len(head))
+
+
+def print_vi(rows):
+    """Print part 1's table."""
+    _print_head('Value iteration, random sparse MDPs (A=4, 5 successors, gamma 0.95, tol 1e-6)',
+                f'{"S":>8} | {"ours s":>7} {"it":>4} {"max|V-V*|":>9} {"peak MB":>8} '
+                f'{"RSS MB":>7} {"res-stop s":>10} | {"plain s":>7} {"it":>4} '
+                f'{"max|V-V*|":>9} {"x":>5} | {"pymdptoolbox":<40}')
     for r in rows:
         if 'error' in r:
             print(f'{r["S"]:>8} | failed: {r["error"]}')
@@ -484,6 +497,7 @@ class DeciderAgent:
         from mdp_planner.core.decider import Decider
         self.sim = sim
         self.decider = Decider(settings)
+        self.solve_times = []      # [s] of every re-solve
         self.decider.step(0.0, roadmap=(sim.rm.nodes, sim.rm.edges))
         assert self.decider.edge_index(1, 2) == sim.door
         self.plan = sim.rm.nodes[sim.open_plan.shortest_route(sim.start)]
@@ -495,7 +509,11 @@ class DeciderAgent:
         d = nodes[facing] - nodes[node] if facing is not None else (1.0, 0.0)
         pose = np.array([*nodes[node], np.arctan2(d[1], d[0])])
         scan = Scan(pose, ranges, 0.0, 2.0 * np.pi / N_BEAMS, RANGE_MIN, RANGE_MAX)
-        route = self.decider.step(now, pose=pose, scans=[scan], **inputs).status['route_nodes']
+        solves = self.decider.solves
+        status = self.decider.step(now, pose=pose, scans=[scan], **inputs).status
+        if self.decider.solves != solves:
+            self.solve_times.append(status['solve_time'])
+        route = status['route_nodes']
         if node == self.sim.goal:
             return node
         if len(route) < 2:
@@ -523,17 +541,18 @@ class DeciderAgent:
         return t, tried, waited
 
 
-def run_routes(q, trials, half_life, blocked_cost=BLOCKED_COST, seed=0):
+def run_routes(q, trials, half_life, blocked_cost=BLOCKED_COST, seed=0,
+               solver='value_iteration'):
     """One shut-probability ``q``: the strategies on the same seeded trials.
 
-    The decider runs with the shipped settings but ``half_life`` [s] and
-    ``blocked_cost`` [s].
+    The decider runs with the shipped settings but ``half_life`` [s], ``blocked_cost``
+    [s] and ``solver``.
     """
     sim = CorridorSim()
     rng = np.random.default_rng(seed)
     shut = rng.random(trials) < q
     settings = dataclasses.replace(shipped_settings(), belief_half_life=half_life,
-                                   blocked_cost=blocked_cost)
+                                   blocked_cost=blocked_cost, solver=solver)
     agent = DeciderAgent(sim, settings)
     beliefs = agent.decider.beliefs
     clock, times, tried, waits, door_belief = 0.0, [], [], [], []
@@ -552,7 +571,10 @@ def run_routes(q, trials, half_life, blocked_cost=BLOCKED_COST, seed=0):
     # The best policy without foresight, even knowing q: always short (and replan) or
     # always long, whichever is faster on these trials.
     blind = min(float(d.mean()), float(long_.mean()))
+    solve = np.array(agent.solve_times) * 1e3
     return {'q': q, 'half_life': half_life, 'blocked_cost': blocked_cost, 'trials': trials,
+            'solver': solver, 'solves': len(solve),
+            'solve_ms_median': float(np.median(solve)), 'solve_ms_max': float(solve.max()),
             'shut_fraction': float(shut.mean()),
             'dijkstra': float(d.mean()), 'always_long': float(long_.mean()),
             'best_blind': blind,
@@ -568,18 +590,114 @@ def run_routes(q, trials, half_life, blocked_cost=BLOCKED_COST, seed=0):
             'sim_hours': clock / 3600.0}
 
 
-def part_routes(qs, trials, configs):
-    """Part 3: every q for each (half-life [s], blocked_cost [s]) configuration."""
+def part_routes(qs, trials, configs, solvers=SOLVERS):
+    """Part 3: every q and solver for each (half-life [s], blocked_cost [s]) configuration."""
     shipped = shipped_config()
     rows = []
-    jobs = [(q, h, f) for h, f in configs for q in qs]
-    for q, h, f in tqdm(jobs, desc='corridor world', unit='run'):
+    jobs = [(q, h, f, solver) for h, f in configs for q in qs for solver in solvers]
+    for q, h, f, solver in tqdm(jobs, desc='corridor world', unit='run'):
         try:
-            rows.append(run_routes(q, trials, h, f))
+            rows.append(run_routes(q, trials, h, f, solver=solver))
         except RuntimeError as exc:
-            rows.append({'q': q, 'half_life': h, 'blocked_cost': f, 'error': str(exc)})
+            rows.append({'q': q, 'half_life': h, 'blocked_cost': f, 'solver': solver,
+                         'error': str(exc)})
         rows[-1]['shipped'] = (h, f) == (shipped['half_life'], shipped['blocked_cost'])
+    for r in rows:
+        vi = next((v for v in rows if v.get('solver') == 'value_iteration' and 'mdp' in v
+                   and (v['q'], v['half_life'], v['blocked_cost'])
+                   == (r['q'], r['half_life'], r['blocked_cost'])), None)
+        if 'mdp' in r and vi is not None:
+            r['vs_value_iteration'] = r['mdp'] / vi['mdp']
     return rows
+
+
+STACK_MAPS = ('tb3_sandbox', 'warehouse')
+DOUBTED_BELIEFS = (0.02, 0.05, 0.3, 0.6)    # open-belief of the doubted edges
+
+
+def stack_roadmap(name):
+    """The roadmap map_node builds on ``config/maps/<name>.yaml`` (cached)."""
+    from mdp_planner.core.occupancy import OccupancyGrid
+    from mdp_planner.core.roadmap import build_prm
+    from mdp_planner.nodes.map_node import auto_samples
+    grid = OccupancyGrid.from_yaml(str(ROOT / 'config' / 'maps' / f'{name}.yaml'))
+    settings = shipped_settings()
+    n = auto_samples(grid, settings.robot_radius, settings.allow_unknown)
+    return build_prm(grid, n_samples=n, robot_radius=settings.robot_radius, seed=0,
+                     cache=True)
+
+
+def decide_once(rm, start, goal, doubted, belief, lasting, solver):
+    """A decider with the shipped settings and ``solver``: plan, then doubted edges.
+
+    ``doubted``: (u, v) node pairs given open-belief ``belief`` (lasting or not); returns
+    ``(decider, status)`` of the decision at ``start``.
+    """
+    from mdp_planner.core.decider import Decider
+    from mdp_planner.core.route_mdp import RouteMDP
+    d = Decider(dataclasses.replace(shipped_settings(), solver=solver))
+    pose = (*rm.nodes[start], 0.0)
+    plan = rm.nodes[RouteMDP(rm, goal).shortest_route(start)]
+    d.step(0.0, roadmap=(rm.nodes, rm.edges), plan=plan, pose=pose)
+    b, e = d.beliefs, [d.edge_index(u, v) for u, v in doubted]
+    b.beta[e] = b.alpha[e] * (1.0 - belief) / belief
+    b.persistent[e] = lasting
+    return d, d.step(0.1, pose=pose).status
+
+
+def part_stack_roadmaps(trials, maps=STACK_MAPS, seed=0):
+    """Both solvers on the same doubted-edge trials on each stack roadmap."""
+    from mdp_planner.core.route_mdp import RouteMDP
+    rows = []
+    for name in maps:
+        rm = stack_roadmap(name)
+        rng = np.random.default_rng(seed)
+        ratios, same, times = [], 0, {solver: [] for solver in SOLVERS}
+        for k in tqdm(range(trials), desc=f'{name} roadmap', unit='trial'):
+            while True:
+                start, goal = (int(x) for x in rng.integers(rm.n_nodes, size=2))
+                route = RouteMDP(rm, goal).shortest_route(start)
+                if len(route) >= 6:
+                    break
+            first = int(rng.integers(4))
+            doubted = list(zip(route[first:], route[first + 1:]))[:int(rng.integers(1, 4))]
+            belief = float(rng.choice(DOUBTED_BELIEFS))
+            decided = {solver: decide_once(rm, start, goal, doubted, belief, k % 2 == 1,
+                                           solver) for solver in SOLVERS}
+            vi_decider = decided['value_iteration'][0]
+            route_time = {solver: vi_decider.route_mdp.route_time(status['route_nodes'])
+                          for solver, (_, status) in decided.items()}
+            ratios.append(route_time['q_learning'] / route_time['value_iteration'])
+            same += (decided['q_learning'][1]['route_nodes']
+                     == decided['value_iteration'][1]['route_nodes'])
+            for solver, (_, status) in decided.items():
+                times[solver].append(status['solve_time'] * 1e3)
+        r = np.array(ratios)
+        rows.append({'map': name, 'nodes': rm.n_nodes, 'edges': rm.n_edges, 'trials': trials,
+                     'q_over_vi_mean': float(r.mean()), 'q_over_vi_max': float(r.max()),
+                     'q_within_5pct': float(np.mean(r <= 1.05)), 'same_route': same / trials,
+                     'solve_ms': {solver: {'median': float(np.median(t)),
+                                           'max': float(np.max(t))}
+                                  for solver, t in times.items()}})
+    return rows
+
+
+def print_stack_roadmaps(rows):
+    """Print the second routes table."""
+    _print_head('Decisions on the stack\'s roadmaps: q_learning against value iteration on '
+                'the same doubted-edge trials (route time in value iteration\'s MDP)',
+                f'{"map":<12} {"nodes":>6} {"trials":>6} | {"QL/VI mean":>10} {"max":>6} '
+                f'{"<= 1.05":>7} {"same":>5} | {"VI solve ms":>11} {"max":>6} | '
+                f'{"QL solve ms":>11} {"max":>6}')
+    for r in rows:
+        vi, ql = r['solve_ms']['value_iteration'], r['solve_ms']['q_learning']
+        print(f'{r["map"]:<12} {r["nodes"]:>6} {r["trials"]:>6} | {r["q_over_vi_mean"]:10.4f} '
+              f'{r["q_over_vi_max"]:6.3f} {100 * r["q_within_5pct"]:6.0f}% '
+              f'{100 * r["same_route"]:4.0f}% | {vi["median"]:11.0f} {vi["max"]:6.0f} | '
+              f'{ql["median"]:11.0f} {ql["max"]:6.0f}')
+    print('QL/VI: time of the route q_learning chose over value iteration\'s; <= 1.05: share '
+          'of trials within 5 %; same: identical routes; solve ms: the decider\'s re-solve '
+          '(route MDP build + solve or learning), median and slowest.')
 
 
 def print_routes(rows, shipped=None):
@@ -591,31 +709,38 @@ def print_routes(rows, shipped=None):
     print(f'* = the shipped decision_node configuration (config/params.yaml: belief_half_life '
           f'{shipped["half_life"]:.0f} s, blocked_cost {shipped["blocked_cost"]:.0f} s)'
           + ('' if ran else '; not among these rows'))
-    head = (f'  {"half-life s":>11} {"fail s":>6} {"q":>4} | {"Dijkstra":>8} {"long":>6} '
-            f'{"MDP":>7} {"oracle":>7} | '
-            f'{"MDP/oracle":>10} {"blind/orc":>9} {"MDP/blind":>9} {"vs Dijkstra":>11} | '
-            f'{"tried short":>11} {"door belief":>11} {"wait s":>6}')
+    head = (f'  {"half-life s":>11} {"fail s":>6} {"q":>4} {"solver":<15} | {"Dijkstra":>8} '
+            f'{"long":>6} {"MDP":>7} {"oracle":>7} | '
+            f'{"MDP/oracle":>10} {"blind/orc":>9} {"MDP/blind":>9} {"vs Dijkstra":>11} '
+            f'{"vs VI":>6} | {"tried short":>11} {"door belief":>11} {"wait s":>6} | '
+            f'{"solve ms":>11}')
     print(head)
     print('-' * len(head))
     for r in rows:
         mark = '*' if r.get('shipped') else ' '
+        key = (f'{mark} {r["half_life"]:>11.0f} {r["blocked_cost"]:>6.0f} {r["q"]:>4.1f} '
+               f'{r.get("solver", "value_iteration"):<15}')
         if 'error' in r:
-            print(f'{mark} {r["half_life"]:>11.0f} {r["blocked_cost"]:>6.0f} {r["q"]:>4.1f} | '
-                  f'{r["error"]}')
+            print(f'{key} | {r["error"]}')
             continue
-        print(f'{mark} {r["half_life"]:>11.0f} {r["blocked_cost"]:>6.0f} {r["q"]:>4.1f} | '
-              f'{r["dijkstra"]:8.1f} {r["always_long"]:6.1f} {r["mdp"]:7.1f} '
+        vs_vi = r.get('vs_value_iteration')
+        print(f'{key} | {r["dijkstra"]:8.1f} {r["always_long"]:6.1f} {r["mdp"]:7.1f} '
               f'{r["oracle"]:7.1f} | {r["mdp_over_oracle"]:10.3f} '
               f'{r["information_cost"]:9.3f} {r["learning_cost"]:9.3f} '
-              f'{100 * r["mdp_faster_than_dijkstra"]:10.1f}% | {r["tried_short"]:11.3f} '
-              f'{r["mean_door_belief"]:11.3f} {r["mean_wait_at_door"]:6.2f}')
+              f'{100 * r["mdp_faster_than_dijkstra"]:10.1f}% '
+              f'{vs_vi if vs_vi is not None else float("nan"):6.3f} | '
+              f'{r["tried_short"]:11.3f} {r["mean_door_belief"]:11.3f} '
+              f'{r["mean_wait_at_door"]:6.2f} | '
+              f'{r["solve_ms_median"]:5.1f} {r["solve_ms_max"]:5.0f}')
     print('fail s: blocked_cost, the MDP\'s time lost per failed try (decision_node default '
           '10 s; 100 s fits this world: 12 m in and back plus the 1 m longer corridor)')
     print('long: always the long corridor. blind: the better of Dijkstra and long, the best '
           'policy without foresight; blind/orc is the cost of not knowing the door, MDP/blind '
           'the cost of learning q (MDP/oracle is their product).')
-    print('vs Dijkstra: how much faster the MDP is; tried short: fraction of trials that '
-          'drove to the door; door belief: mean open-belief of the door edge at trial start.')
+    print('vs Dijkstra: how much faster the MDP is; vs VI: this solver\'s MDP time over '
+          'value iteration\'s on the same trials; tried short: fraction of trials that '
+          'drove to the door; door belief: mean open-belief of the door edge at trial start; '
+          'solve ms: median and slowest re-solve of the decider.')
 
 
 # ---------------------------------------------------------------------- main
@@ -662,6 +787,8 @@ def main(argv=None):
         results['routes_shipped_config'] = dict(shipped,
                                                 settings=dataclasses.asdict(shipped_settings()))
         print_routes(results['routes'], shipped)
+        results['routes_stack_roadmaps'] = part_stack_roadmaps(10 if quick else 50)
+        print_stack_roadmaps(results['routes_stack_roadmaps'])
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists() and args.part != 'all':
         merged = json.loads(out.read_text())

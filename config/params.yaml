@@ -50,6 +50,8 @@
     pso_c1: 1.49618
     pso_c2: 1.49618
     seed: 0
+    planning_timeout: 5.0    # [s wall] compute_path_to_pose answers TIMEOUT after this long
+    planner_ids: [GridBased] # compute_path_to_pose planner_id accepted besides "" (Nav2's BT id)
 
 /**/decision_node:
   ros__parameters:
@@ -73,8 +75,9 @@
     max_evidence: 500.0      # cap on the evidence per edge beyond the prior (sets p_min)
     max_iterations: 100000   # value / policy iteration sweep limit
     resolve_belief_change: 0.02  # re-solve when an edge belief has moved this much
-    q_learning_steps: 20000  # solver q_learning: env steps per re-solve
-    q_learning_rate: 0.3     # Q-learning step size alpha
+    q_learning_steps: 50000  # solver q_learning: env steps per re-solve, all robots together
+    q_learning_envs: 256     # ... robots learning side by side (one numpy batch a step)
+    q_learning_rate: 0.02    # a state-action's first step in a re-solve; its n-th a/(1+a(n-1))
     q_exploration_initial_eps: 0.3  # epsilon-greedy rate at the start of each re-solve ...
     q_exploration_final_eps: 0.05   # ... decaying linearly to this ...
     q_exploration_fraction: 0.5     # ... over this share of q_learning_steps

@@ -206,7 +206,8 @@ def test_q_learning_relearns_when_the_mdp_states_change():
     # Same states: the table learns on.
     q = agent.q_table.copy()
     run.step(settings=DeciderSettings(solver='q_learning', q_learning_steps=2001))
-    assert d.agent is agent and agent.num_timesteps == 2001
+    # Whole batches of q_learning_envs robots: 8 x 256 transitions.
+    assert d.agent is agent and agent.num_timesteps == 2048
     assert not np.array_equal(agent.q_table, q)
     # Edge 0-1 lasting: two 'just found blocked' states, a new table.
     b.see_blocked([E01], 1.0, run.now)
@@ -243,20 +244,19 @@ def test_an_empty_plan_empties_the_route_until_a_new_plan():
 def test_garbage_scans_are_counted_and_ignored():
     run = Run()
     d = run.decider
-    garbage = [np.full(N_BEAMS, np.nan), np.full(N_BEAMS, np.inf),
-               blocker_scan()[:200], np.full(N_BEAMS, -np.inf)]
+    garbage = [np.full(N_BEAMS, np.nan), blocker_scan()[:200], np.full(N_BEAMS, -np.inf)]
     out = run.step(scans=[scan(r) for r in garbage * 3])
-    assert len(out.rejected) == 12 and d.rejected_scans == 12
+    assert len(out.rejected) == 9 and d.rejected_scans == 9
     # A blocker scan whose angle fields disagree with its length is garbage too.
     out = run.step(scans=[scan(blocker_scan(), angle_max=math.pi)])
-    assert out.rejected == [d.last_scan_problem] and out.status['rejected_scans'] == 13
+    assert out.rejected == [d.last_scan_problem] and out.status['rejected_scans'] == 10
     np.testing.assert_allclose(d.beliefs.mean, 0.95)
     np.testing.assert_allclose(out.status['route_nodes'], [0, 1, 2, 3])
     # Legal scans with a few inf / NaN beams and nothing near an edge change nothing.
     ranges = np.full(N_BEAMS, 3.0)
     ranges[::3], ranges[1::7] = np.inf, np.nan
     out = run.step(scans=[scan(ranges)])
-    assert out.rejected == [] and d.rejected_scans == 13
+    assert out.rejected == [] and d.rejected_scans == 10
     np.testing.assert_allclose(d.beliefs.mean, 0.95)
     # Garbage is counted before there is a roadmap; a scan without a pose is not placed.
     fresh = Decider()
@@ -306,3 +306,105 @@ def test_settings_from_a_parameter_dict_ignore_other_names():
                                    'q_learning_rate': 0.5})
     assert s.solver == 'policy_iteration' and s.q_learning_rate == 0.5
     assert s.belief_half_life == DeciderSettings().belief_half_life
+
+
+def test_a_scan_of_inf_alone_is_open_space_not_garbage():
+    # REP 117: +inf is "no return within range", what a lidar sees in open space.
+    run = Run()
+    d = run.decider
+    run.scans(blocker_scan(), 3)
+    assert d.beliefs.sighting[E01]
+    out = run.step(scans=[scan(np.full(N_BEAMS, np.inf))] * 3)
+    assert out.rejected == [] and d.rejected_scans == 0
+    # Placed and observed: from out of range of edge 0-1 it ends the sighting.
+    out = run.step(pose=(5.0, 0.0, 0.0), scans=[scan(np.full(N_BEAMS, np.inf), (5.0, 0.0, 0.0))])
+    assert out.rejected == [] and not d.beliefs.sighting[E01] and d.beliefs.persistent[E01]
+
+
+@pytest.mark.parametrize('bad', ['inf', 'nan', 'far', 'edge'])
+def test_a_bad_roadmap_is_ignored_whole(bad):
+    run = Run()
+    d = run.decider
+    roadmap, tree, beliefs = d.roadmap, d.tree, d.beliefs
+    nodes, edges = NODES.copy(), EDGES.copy()
+    if bad == 'edge':
+        edges[2, 1] = 99                         # not a node
+    else:
+        nodes[2, 0] = {'inf': np.inf, 'nan': np.nan, 'far': 1e308}[bad]
+    nodes = np.vstack([nodes, [[9.0, 9.0]]])     # would change the node count
+    out = run.step(roadmap=(nodes, edges), pose=(0.7, 0.02, 0.0))
+    assert [what for what, _ in out.ignored] == ['roadmap']
+    assert 'keeping the roadmap in use' in out.ignored[0][1]
+    # Nothing of it was applied: roadmap, tree and beliefs are the ones in use.
+    assert d.roadmap is roadmap and d.tree is tree and d.beliefs is beliefs
+    assert d.tree.n == d.roadmap.n_nodes == len(NODES)
+    assert out.status['route_nodes'] == [1, 2, 3] and out.notes == []
+
+
+def test_a_roadmap_without_nodes_is_no_roadmap_with_one_note():
+    run = Run()
+    d = run.decider
+    out = run.step(roadmap=(np.zeros((0, 2)), np.zeros((0, 2), np.int64)))
+    assert out.notes == [('warning', 'roadmap without edges (0 nodes): no route decisions '
+                                     'until a roadmap with edges arrives')]
+    assert d.roadmap is None and d.tree is None and out.status is None
+    # Steps go on quietly (once a worker logged an AttributeError on every one).
+    for k in range(20):
+        out = run.step(pose=(0.1 * k, 0.0, 0.0), scans=[scan(blocker_scan())],
+                       plan=PLAN if k == 5 else None)
+        assert out.notes == [] and out.ignored == [] and out.status is None
+    # A roadmap brings the decisions back, for the plan already held.
+    out = run.step(roadmap=(NODES, EDGES), pose=START)
+    assert out.status['route_nodes'] == [0, 1, 2, 3] and out.status['goal_node'] == 3
+    # Nodes but no edges: no roadmap either.
+    out = run.step(roadmap=(NODES, np.zeros((0, 2), np.int64)), pose=START)
+    assert out.notes[0][1].startswith('roadmap without edges (6 nodes)')
+    assert d.roadmap is None and out.status is None
+
+
+@pytest.mark.parametrize('pose', [(1e308, 1e308, 0.0), (np.nan, 0.0, 0.0),
+                                  (0.0, 0.0, np.inf), (2e7, 0.0, 0.0)])
+def test_a_pose_out_of_range_is_ignored_and_the_last_good_one_kept(pose):
+    run = Run()
+    run.step(pose=(0.7, 0.02, 0.0))
+    out = run.step(pose=pose, scans=[scan(blocker_scan(), pose)])
+    assert [what for what, _ in out.ignored] == ['pose'] and out.rejected == []
+    np.testing.assert_allclose(run.decider.pose, (0.7, 0.02, 0.0))
+    assert run.status['current_node'] == 1
+    np.testing.assert_allclose(run.decider.beliefs.mean, 0.95)    # the scan was not placed
+
+
+def test_a_plan_out_of_range_is_ignored_and_the_plan_kept():
+    run = Run()
+    for bad in (PLAN + 1e308, np.where(PLAN == 1.5, np.nan, PLAN)):
+        out = run.step(plan=bad, pose=START)
+        assert [what for what, _ in out.ignored] == ['plan']
+        np.testing.assert_allclose(run.decider.plan, PLAN)
+        assert out.status['goal_node'] == 3 and out.route is None
+
+
+@pytest.mark.parametrize('edge, weight, lasting', [((1, 2), 5.0, False), ((1, 2), 5.0, True),
+                                                   ((2, 3), 20.0, False), ((2, 3), 2.0, True)])
+def test_q_learning_picks_the_route_value_iteration_picks(edge, weight, lasting):
+    # An edge doubted one or two hops ahead: from node 0 the detour 0-4-5-3 is the better
+    # way, which the warm start (the prior's values, no evidence) does not know.
+    def decide(**settings):
+        d = Decider(DeciderSettings(**settings))
+        d.step(0.0, roadmap=(NODES, EDGES), plan=PLAN, pose=START)
+        e = d.edge_index(*edge)
+        d.beliefs.see_blocked([e], weight, 0.1)
+        if lasting:
+            d.beliefs.end_sighting([e])      # it outlasted a visit: a failure means going round
+        return d, d.step(0.2, pose=START).status
+
+    _, vi = decide()
+    d, ql = decide(solver='q_learning')
+    assert vi['route_nodes'] == [0, 4, 5, 3] and ql['route_nodes'] == vi['route_nodes']
+    assert ql['expected_time_to_goal'] == pytest.approx(vi['expected_time_to_goal'], rel=1e-9)
+    assert ql['solver'] == 'q_learning' and ql['iterations'] == d.agent.num_timesteps
+    # The values acted on are the learned table's, and learning is what found the detour.
+    mdp = d.route_mdp
+    q = np.where(mdp.action_mask, d.agent.q_table, -np.inf)
+    np.testing.assert_array_equal(mdp.V, q.max(axis=1)[:len(NODES)])
+    _, untrained = decide(solver='q_learning', q_learning_steps=1)
+    assert untrained['route_nodes'] == [0, 1, 2, 3]

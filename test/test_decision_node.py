@@ -6,15 +6,16 @@ import math
 import numpy as np
 import pytest
 from conftest import spin_until, wait_for_subscribers
+from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry, Path
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import String
 from test_decider import EDGES, INC, N_BEAMS, NODES, PLAN, blocker_scan, border_scan
+from test_frames import pose_message
 from visualization_msgs.msg import MarkerArray
 
-from mdp_planner.nodes.conversions import (msg_to_points, path_to_msg, roadmap_to_markers,
-                                           yaw_to_quaternion)
+from mdp_planner.nodes.conversions import msg_to_points, path_to_msg, roadmap_to_markers
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
 
 
@@ -30,6 +31,7 @@ class Harness:
         self.roadmap_pub = n.create_publisher(MarkerArray, 'roadmap', LATCHED)
         self.plan_pub = n.create_publisher(Path, 'plan', LATCHED)
         self.odom_pub = n.create_publisher(Odometry, 'odom', RELIABLE)
+        self.amcl_pub = n.create_publisher(PoseWithCovarianceStamped, 'amcl_pose', LATCHED)
         self.scan_pub = n.create_publisher(LaserScan, 'scan', SENSOR)
         self.routes, self.status, self.beliefs = [], [], []
         n.create_subscription(Path, 'route', self.routes.append, RELIABLE)
@@ -45,12 +47,17 @@ class Harness:
         self.plan_pub.publish(path_to_msg(plan, 'map', self.stamp()))
 
     def publish_odom(self, x=0.0, y=0.0, yaw=0.0):
-        msg = Odometry()
-        msg.header.frame_id = 'map'
-        msg.header.stamp = self.stamp()
-        msg.pose.pose.position.x, msg.pose.pose.position.y = float(x), float(y)
-        msg.pose.pose.orientation = yaw_to_quaternion(yaw)
-        self.odom_pub.publish(msg)
+        """The robot at (x, y, yaw) in the map: amcl_pose, then odometry of the same stamp.
+
+        The first time, the fix is waited for: the node takes the pose on each odometry.
+        """
+        stamp = self.stamp()
+        if all(math.isfinite(v) and abs(v) < 1e6 for v in (x, y, yaw)):
+            self.amcl_pub.publish(pose_message(PoseWithCovarianceStamped, 'map', x, y, yaw,
+                                               stamp))
+            if self.decision.localization.pose() is None:
+                assert self.spin_until(lambda: self.decision.localization.pose() is not None)
+        self.odom_pub.publish(pose_message(Odometry, 'odom', x, y, yaw, stamp))
 
     def publish_scan(self, ranges, angle_max=INC * (N_BEAMS - 1)):
         msg = LaserScan()
@@ -68,12 +75,14 @@ class Harness:
 def start_world(executor, **params):
     """A decision_node with ``params``, the roadmap and plan published, inputs connected."""
     from mdp_planner.nodes.decision_node import DecisionNode
+    params = dict(pose_source='topic', **params)  # the map pose from amcl_pose, distro or not
     node = DecisionNode(parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
     executor.add_node(node)
     h = Harness(executor)
     h.decision = node
     h.publish_world()
     assert wait_for_subscribers(executor, h.odom_pub)
+    assert wait_for_subscribers(executor, h.amcl_pub)
     assert wait_for_subscribers(executor, h.scan_pub)
     return h
 
@@ -248,8 +257,7 @@ def test_garbage_scans_are_ignored_with_a_warning(world, capfd):
     h = world
     h.publish_odom(0.0, 0.0, 0.0)
     assert h.spin_until(lambda: h.routes and len(h.routes[-1].poses) == len(PLAN))
-    garbage = [np.full(N_BEAMS, np.nan), np.full(N_BEAMS, np.inf),
-               blocker_scan()[:200], np.full(N_BEAMS, -np.inf)]
+    garbage = [np.full(N_BEAMS, np.nan), blocker_scan()[:200], np.full(N_BEAMS, -np.inf)]
     # Scans are best effort with a short queue: publish at a sensor's pace.
     for _ in range(3):
         for ranges in garbage:
@@ -257,19 +265,26 @@ def test_garbage_scans_are_ignored_with_a_warning(world, capfd):
             h.spin_until(lambda: False, timeout=0.02)
     # A blocker scan whose angle fields disagree with its length is garbage too.
     h.publish_scan(blocker_scan(), angle_max=math.pi)
-    assert h.spin_until(lambda: h.decision.decider.rejected_scans >= 13)
+    assert h.spin_until(lambda: h.status and h.status[-1]['rejected_scans'] >= 10)
     h.spin_until(lambda: False, timeout=0.5)
     np.testing.assert_allclose(h.decision.decider.beliefs.mean, 0.95)
     np.testing.assert_allclose(route_points(h), PLAN, atol=1e-9)
-    assert 'ignoring garbage scan' in capfd.readouterr().err
-    # Legal scans with a few inf / NaN beams and nothing near an edge change nothing either.
+    err = capfd.readouterr().err
+    # One line per cause, not one per scan (each cause came 3 times within the period).
+    assert err.count('dropped scan: beam count mismatch') == 1, err
+    assert err.count('dropped scan: no beam measured') == 1, err
+    # Legal scans with a few inf / NaN beams and nothing near an edge change nothing either,
+    # nor does a scan of +inf alone (REP 117: no return within range, open space).
     ranges = np.full(N_BEAMS, 3.0)
     ranges[::3], ranges[1::7] = np.inf, np.nan
-    before = h.decision.decider.rejected_scans
+    before = h.status[-1]['rejected_scans']
     h.publish_scan(ranges)
-    h.spin_until(lambda: False, timeout=0.5)
-    assert h.decision.decider.rejected_scans == before
+    h.spin_until(lambda: False, timeout=0.2)
+    h.publish_scan(np.full(N_BEAMS, np.inf))
+    h.spin_until(lambda: False, timeout=1.2)         # past a status heartbeat
+    assert h.status[-1]['rejected_scans'] == before
     np.testing.assert_allclose(h.decision.decider.beliefs.mean, 0.95)
+    assert 'dropped scan' not in capfd.readouterr().err
 
 
 def test_traversing_an_edge_raises_its_belief(world):
@@ -337,3 +352,61 @@ def test_map_walls_are_not_blockers(world):
             break
     assert h.spin_until(lambda: h.status[-1]['following'] == 'roadmap', timeout=5.0)
     assert h.decision.decider.beliefs.mean[0] < 0.95
+
+
+def publish_roadmap(h, nodes, edges=EDGES):
+    h.roadmap_pub.publish(roadmap_to_markers(nodes, edges, 'map', h.stamp()))
+
+
+def test_a_roadmap_with_inf_nodes_is_dropped_and_the_old_one_kept(world, capfd):
+    h = world
+    node = h.decision
+    h.publish_odom(0.0, 0.0, 0.0)
+    assert h.spin_until(lambda: h.routes and len(h.routes[-1].poses) == len(PLAN))
+    roadmap, tree = node.decider.roadmap, node.decider.tree
+    bad = NODES.copy()
+    bad[2, 0] = np.inf
+    publish_roadmap(h, bad)
+    h.spin_until(lambda: False, timeout=1.0)
+    err = capfd.readouterr().err
+    assert 'dropped roadmap: non-finite roadmap node' in err and 'failed' not in err
+    assert node.decider.roadmap is roadmap and node.decider.tree is tree
+    # Still deciding on the roadmap in use.
+    block_edge_0_1(h, 20)
+    assert h.spin_until(lambda: h.status[-1]['following'] == 'roadmap', timeout=5.0)
+
+
+def test_a_roadmap_without_nodes_logs_once_and_the_worker_stays_quiet(world, capfd):
+    h = world
+    h.publish_odom(0.0, 0.0, 0.0)
+    assert h.spin_until(lambda: h.routes)
+    publish_roadmap(h, np.zeros((0, 2)), np.zeros((0, 2), np.int64))
+    assert h.spin_until(lambda: h.decision.decider.roadmap is None)
+    # Two seconds of odom at 50 Hz and scans at 10 Hz: the worker steps many times.
+    for k in range(100):
+        h.publish_odom(0.001 * k, 0.0, 0.0)
+        if k % 5 == 0:
+            h.publish_scan(blocker_scan())
+        h.spin_until(lambda: False, timeout=0.02)
+    err = capfd.readouterr().err
+    assert err.count('roadmap without edges (0 nodes)') == 1, err
+    assert 'failed' not in err and 'Error' not in err, err
+    # A roadmap with nodes brings the decisions back.
+    publish_roadmap(h, NODES)
+    assert h.spin_until(lambda: h.status and h.status[-1].get('goal_node') == 3)
+
+
+@pytest.mark.parametrize('x', [1e308, math.nan, 2e7])
+def test_odom_out_of_range_is_dropped_and_the_last_pose_kept(world, capfd, x):
+    h = world
+    node = h.decision
+    h.publish_odom(1.0, 0.05, 0.0)
+    assert h.spin_until(lambda: h.status and h.status[-1]['current_node'] == 1)
+    for _ in range(20):
+        h.publish_odom(x, x, 0.0)
+        h.spin_until(lambda: False, timeout=0.02)
+    h.spin_until(lambda: False, timeout=1.2)
+    err = capfd.readouterr().err
+    assert err.count('dropped odom') == 1 and 'failed' not in err, err
+    np.testing.assert_allclose(node.decider.pose, (1.0, 0.05, 0.0), atol=1e-12)
+    assert h.status[-1]['current_node'] == 1

@@ -196,23 +196,26 @@ def check_scan(ranges, angle_min: float, angle_max: float, angle_increment: floa
 
     Garbage: non-finite or inconsistent angle/range fields, a beam count that does not
     match ``angle_min .. angle_max`` in steps of ``angle_increment`` (one beam of slack
-    for drivers that include or omit the end point), or no finite range at all. Single
-    NaN / inf beams are legal (REP 117: invalid / no return) and simply carry no hit.
+    for drivers that include or omit the end point), or not one beam measured (every
+    range NaN or -inf). NaN / +-inf beams are legal (REP 117: invalid, no return within
+    range, too close) and carry no hit; a scan of +inf alone is open space all round.
+    The reason reads ``"cause: detail"`` where there is a detail.
     """
     fields = (angle_min, angle_max, angle_increment, range_min, range_max)
     if not all(math.isfinite(float(v)) for v in fields):
         return 'non-finite angle or range limits'
     if angle_increment == 0.0 or (angle_max - angle_min) / angle_increment < 0.0:
-        return f'angle_increment {angle_increment} does not step from angle_min to angle_max'
+        return (f'angle_increment does not step from angle_min to angle_max: '
+                f'{angle_increment} from {angle_min} to {angle_max}')
     if not 0.0 <= range_min < range_max:
-        return f'range limits [{range_min}, {range_max}] are not 0 <= min < max'
+        return f'range limits not 0 <= min < max: [{range_min}, {range_max}]'
     n = len(ranges)
     expected = int(math.floor((angle_max - angle_min) / angle_increment + 1e-6)) + 1
     if n == 0 or abs(n - expected) > 1:
-        return f'{n} ranges, but the angle fields give {expected} beams'
+        return f'beam count mismatch: {n} ranges, the angle fields give {expected}'
     r = np.asarray(ranges, dtype=np.float64)
-    if not np.isfinite(r).any():
-        return 'no finite range in the scan (all NaN / inf)'
+    if not (np.isfinite(r) | (r == np.inf)).any():
+        return 'no beam measured (every range NaN or -inf)'
     return None
 
 

@@ -19,9 +19,10 @@ from scipy.spatial import cKDTree
 from mdp_planner.core.beliefs import (EdgeBeliefs, MappedObstacles, blocked_edges, check_scan,
                                       scan_points)
 from mdp_planner.core.mdp import logistic_prior
+from mdp_planner.core.occupancy import MAX_COORDINATE
 from mdp_planner.core.polyline import (distance_to_polyline, nearest_segment,
                                        point_segment_distance)
-from mdp_planner.core.qlearning import QLearning
+from mdp_planner.core.qlearning import BatchQLearning
 from mdp_planner.core.roadmap import Roadmap
 from mdp_planner.core.route_mdp import RouteChooser, RouteEnv, RouteMDP
 
@@ -32,9 +33,13 @@ BELIEF_SETTINGS = {'prior_model', 'prior_success', 'prior_strength', 'max_eviden
 #: settings whose change re-inflates the map.
 GRID_SETTINGS = {'robot_radius', 'allow_unknown'}
 #: settings whose change starts a new Q-learning agent.
-AGENT_SETTINGS = {'solver', 'seed', 'gamma', 'q_learning_rate', 'q_exploration_initial_eps',
-                  'q_exploration_final_eps', 'q_exploration_fraction'}
+AGENT_SETTINGS = {'solver', 'seed', 'gamma', 'q_learning_rate', 'q_learning_envs',
+                  'q_exploration_initial_eps', 'q_exploration_final_eps',
+                  'q_exploration_fraction'}
 SNAP_CANDIDATES = 8      # nearest roadmap nodes tried for a visible one when snapping
+# A Q-learning episode is cut after this many times the plan's hops, plus the slack: a
+# robot that wandered that far teaches little about the route from here.
+Q_EPISODE_HOPS, Q_EPISODE_SLACK = 3, 10
 
 
 @dataclass(frozen=True)
@@ -63,8 +68,9 @@ class DeciderSettings:
     nominal_speed: float = 0.22           # [m/s] edge length -> time
     blocked_cost: float = 10.0            # [s] lost per blocked try (MDP failure cost)
     resolve_belief_change: float = 0.02   # re-solve when a belief moved this much
-    q_learning_steps: int = 20_000        # env steps per Q-learning re-solve
-    q_learning_rate: float = 0.3          # Q-learning step size alpha
+    q_learning_steps: int = 50_000        # env steps per Q-learning re-solve (all robots)
+    q_learning_envs: int = 256            # robots learning side by side
+    q_learning_rate: float = 0.02         # a pair's first step a, its n-th a / (1 + a (n - 1))
     q_exploration_initial_eps: float = 0.3
     q_exploration_final_eps: float = 0.05
     q_exploration_fraction: float = 0.5   # share of the steps over which epsilon decays
@@ -101,7 +107,8 @@ class Decision:
     (empty when an empty plan stopped the robot; ``stopped`` is then True). ``status``:
     the decision status (None when nothing was decided). ``notes``: ``(level, text)``
     for the log, level ``info`` or ``warning``. ``rejected``: why each garbage scan was
-    ignored (they come at the scan rate: log them throttled).
+    ignored; ``ignored``: ``(input, why)`` for each other input dropped (``roadmap``,
+    ``plan``, ``pose``). Both come at sensor rates: log them throttled, per cause.
     """
 
     route: Optional[np.ndarray] = None
@@ -109,6 +116,7 @@ class Decision:
     stopped: bool = False
     notes: list = field(default_factory=list)
     rejected: list = field(default_factory=list)
+    ignored: list = field(default_factory=list)
 
 
 class Decider:
@@ -138,6 +146,7 @@ class Decider:
         self._solved_mean = None
         self._need_solve = False
         self._solve_info = {'solver': None, 'iterations': 0, 'solve_time': 0.0}
+        self.solves = 0            # route MDP solves so far
         self._notes = []
 
     # ------------------------------------------------------------------ one step
@@ -156,7 +165,7 @@ class Decider:
         if grid is not None or changed & GRID_SETTINGS:
             self._set_grid(grid)
         if roadmap is not None:
-            self._set_roadmap(*roadmap, now)
+            self._set_roadmap(roadmap, now, out)
         elif changed & BELIEF_SETTINGS and self.roadmap is not None:
             self._reset_beliefs(now)
         if changed - BELIEF_SETTINGS:
@@ -166,13 +175,24 @@ class Decider:
             self.beliefs.half_life = s.belief_half_life
             self.beliefs.sighting_half_life = s.sighting_half_life
         if plan is not None:
-            self._set_plan(np.asarray(plan, dtype=np.float64).reshape(-1, 2), out)
+            plan = np.asarray(plan, dtype=np.float64).reshape(-1, 2)
+            problem = points_problem(plan)
+            if problem is None:
+                self._set_plan(plan, out)
+            else:
+                out.ignored.append(('plan', f'{problem}; keeping the plan in use'))
+        if pose is not None:
+            problem = pose_problem(pose)
+            if problem is None:
+                self.pose = np.asarray(pose, dtype=np.float64).reshape(3)
+            else:
+                out.ignored.append(('pose', f'{problem}; keeping the last good pose'))
+                pose = None
         scans = [scan for scan in scans if self._usable(scan, out)]
         if self.roadmap is None or self.beliefs is None:
             return out
         self.beliefs.relax(now)
-        if pose is not None:
-            self.pose = np.asarray(pose, dtype=np.float64)
+        if self.pose is not None and (pose is not None or self.current_node is None):
             self._track(now)
         for scan in scans:
             self._observe(scan, now)
@@ -209,11 +229,31 @@ class Decider:
         self.grid = raw.inflate(s.robot_radius, s.allow_unknown)
         self.mapped = MappedObstacles(raw, s.allow_unknown)
 
-    def _set_roadmap(self, nodes, edges, now):
-        self.roadmap = Roadmap.from_graph(nodes, edges)
-        self.tree = cKDTree(self.roadmap.nodes) if self.roadmap.n_nodes else None
-        self.route_mdp, self.agent, self._solved_mean = None, None, None
-        self.reached_node = None
+    def _set_roadmap(self, roadmap, now, out: Decision):
+        """Adopt ``(nodes, edges)`` whole, or keep the roadmap in use and say why not."""
+        try:
+            nodes, edges = roadmap
+            nodes = np.asarray(nodes, dtype=np.float64).reshape(-1, 2)
+            problem = points_problem(nodes, 'roadmap node')
+            if problem is None:
+                roadmap = Roadmap.from_graph(nodes, edges)
+        except (TypeError, ValueError) as exc:
+            problem = f'malformed roadmap: {exc}'
+        if problem is not None:
+            out.ignored.append(('roadmap', f'{problem}; keeping the roadmap in use'))
+            return
+        self.route_mdp, self.agent, self.agent_layout, self._solved_mean = None, None, None, None
+        self.reached_node = self.current_node = self.goal_node = None
+        self.chooser.reset()
+        self.followed = np.zeros(0, dtype=np.int64)
+        if roadmap.n_edges == 0:
+            # No roadmap to decide on (no route anywhere): nothing is decided until one is.
+            self.roadmap = self.tree = self.beliefs = None
+            self._notes.append(('warning', f'roadmap without edges ({roadmap.n_nodes} nodes): '
+                                           'no route decisions until a roadmap with edges '
+                                           'arrives'))
+            return
+        self.roadmap, self.tree = roadmap, cKDTree(roadmap.nodes)
         self._reset_beliefs(now)
         if len(self.plan):
             self._set_plan(self.plan, None)
@@ -252,7 +292,7 @@ class Decider:
             self.current_node = self.snap(plan[0])
 
     def _usable(self, scan: Scan, out: Decision) -> bool:
-        """Count and report a garbage scan; a scan without a pose cannot be placed."""
+        """Count and report a garbage scan; a scan without a good pose cannot be placed."""
         angle_max = scan.angle_max
         if angle_max is None:
             angle_max = scan.angle_min + scan.angle_increment * (len(scan.ranges) - 1)
@@ -263,7 +303,7 @@ class Decider:
             self.last_scan_problem = problem
             out.rejected.append(problem)
             return False
-        return scan.pose is not None
+        return scan.pose is not None and pose_problem(scan.pose) is None
 
     # ------------------------------------------------------------------ where the robot is
     def snap(self, point) -> int:
@@ -360,29 +400,49 @@ class Decider:
         self.route_mdp = mdp
         self._solved_mean = mean.copy()
         self._need_solve = False
+        self.solves += 1
         self._solve_info = {'solver': s.solver, 'iterations': int(iterations),
                             'solve_time': time.perf_counter() - t0}
 
     def _learn(self, mdp) -> int:
+        """Q-learning on the route env from the current node; the MDP adopts its policy.
+
+        The table carries over from re-solve to re-solve toward one goal (the agent's
+        memory of the route values). A new goal or roadmap starts from what the model says
+        before any evidence, :meth:`RouteMDP.retry_q` of the prior beliefs: what the scans
+        and traversals changed since, the agent learns from the env's experience.
+        """
         s = self.settings
-        env = RouteEnv(mdp, start=self.current_node)
+        env = RouteEnv(mdp, start=self.current_node,
+                       max_episode_steps=Q_EPISODE_HOPS * (len(mdp.shortest_route(
+                           self.current_node)) + Q_EPISODE_SLACK))
         # The extra 'just found blocked' states come and go with the lasting edges; a table
         # learned for another layout would put its rows on the wrong states.
         layout = (mdp.goal, mdp.state_node.tobytes(), mdp.blocked_slot.tobytes())
-        if self.agent is None or self.agent.q_table.shape != mdp.action_mask.shape \
-                or self.agent_layout != layout:
-            self.agent = QLearning(env, learning_rate=s.q_learning_rate, gamma=s.gamma,
-                                   exploration_initial_eps=s.q_exploration_initial_eps,
-                                   exploration_final_eps=s.q_exploration_final_eps,
-                                   exploration_fraction=s.q_exploration_fraction,
-                                   q_init=mdp.optimistic_q(), seed=s.seed)
-            self.agent_layout = layout
+        agent = self.agent
+        if agent is None or self.agent_layout is None or self.agent_layout[0] != mdp.goal:
+            q_init = mdp.retry_q(self.beliefs.prior)
+        elif self.agent_layout != layout:
+            # Same goal, other extra states: a node keeps its row, an extra state takes
+            # its node's (the ways on from there, less the edge just found blocked).
+            n = self.roadmap.n_nodes
+            known = agent.q_table[:n][mdp.state_node]
+            q_init = np.where(mdp.action_mask & np.isfinite(known), known,
+                              mdp.retry_q(self.beliefs.prior))
         else:
-            self.agent.set_env(env)
-        self.agent.learn(s.q_learning_steps)
-        q = np.where(mdp.action_mask, self.agent.q_table, -np.inf)
+            q_init = None
+            agent.set_env(env)
+        if q_init is not None:
+            self.agent = agent = BatchQLearning(
+                env, n_envs=s.q_learning_envs, learning_rate=s.q_learning_rate,
+                gamma=s.gamma, exploration_initial_eps=s.q_exploration_initial_eps,
+                exploration_final_eps=s.q_exploration_final_eps,
+                exploration_fraction=s.q_exploration_fraction, q_init=q_init, seed=s.seed)
+            self.agent_layout = layout
+        agent.learn(s.q_learning_steps)
+        q = np.where(mdp.action_mask, agent.q_table, -np.inf)
         mdp.set_policy(q.argmax(axis=1), V=np.where(mdp.state_reachable, q.max(axis=1), 0.0))
-        return s.q_learning_steps
+        return agent.num_timesteps
 
     # ------------------------------------------------------------------ deciding
     def _decide(self):
@@ -446,6 +506,28 @@ class Decider:
             'solve_time': self._solve_info['solve_time'],
             'rejected_scans': self.rejected_scans,
         }
+
+
+def pose_problem(pose) -> Optional[str]:
+    """Why a map-frame pose ``(x, y, yaw)`` [m, m, rad] is unusable, or None."""
+    p = np.asarray(pose, dtype=np.float64).reshape(-1)
+    if p.shape != (3,):
+        return f'a pose has 3 values (x, y, yaw), not {p.size}'
+    if not np.isfinite(p).all():
+        return 'non-finite pose'
+    if np.abs(p[:2]).max() > MAX_COORDINATE:
+        return f'pose out of range: more than {MAX_COORDINATE:g} m from the origin'
+    return None
+
+
+def points_problem(points, what: str = 'plan point') -> Optional[str]:
+    """Why map-frame points (K, 2) [m] are unusable (non-finite or out of range), or None."""
+    points = np.asarray(points, dtype=np.float64)
+    if not np.isfinite(points).all():
+        return f'non-finite {what}'
+    if points.size and np.abs(points).max() > MAX_COORDINATE:
+        return f'{what} out of range: more than {MAX_COORDINATE:g} m from the origin'
+    return None
 
 
 def _finite(value):

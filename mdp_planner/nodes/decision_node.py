@@ -3,8 +3,10 @@
 Subscribes ``roadmap``, ``map`` and ``plan`` (latched), ``odom`` and ``scan`` (sensor-data);
 publishes ``route`` (nav_msgs/Path), ``decision_status`` (std_msgs/String, JSON) and
 ``edge_beliefs`` (MarkerArray, red = believed blocked to green = open). The decider runs in
-a worker thread. The odom pose is taken as the map-frame pose of the lidar (sim_node
-publishes odom in the map frame; the TurtleBot3 lidar sits within 3 cm of the base centre).
+a worker thread. The lidar's map-frame pose is the robot's (TF or ``amcl_pose`` moved on
+with each ``odom``: :mod:`~mdp_planner.nodes.localization`; the TurtleBot3 lidar sits
+within 3 cm of the base centre); an odometry pose is never taken for it.
+A malformed message is dropped with one throttled line per topic and cause.
 """
 
 from __future__ import annotations
@@ -23,11 +25,15 @@ from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
 from mdp_planner.core.decider import PRIORS, SOLVERS, Decider, DeciderSettings, Scan
+from mdp_planner.nodes import localization
 from mdp_planner.nodes.conversions import (edge_belief_markers, markers_to_graph, msg_to_grid,
-                                           msg_to_points, path_to_msg, pose_xy_yaw)
+                                           msg_to_points, path_to_msg)
+from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
 from mdp_planner.nodes.spin import spin_node
+from mdp_planner.nodes.validation import (DropLog, check_laser_scan, check_occupancy_grid,
+                                          check_path, check_roadmap_markers)
 
 MAX_PENDING_SCANS = 50
 WORKER_PERIOD = 0.5        # [s wall] the worker wakes at least this often (belief relaxation)
@@ -95,8 +101,10 @@ def _parameters():
               'has moved this much since the last solve', low=0.0, high=1.0),
         Param('q_learning_steps', d.q_learning_steps, 'Q-learning env steps per re-solve '
               '(solver q_learning)', low=1, high=10_000_000),
-        Param('q_learning_rate', d.q_learning_rate, 'Q-learning step size alpha (solver '
-              'q_learning)', low=1e-6, high=1.0),
+        Param('q_learning_rate', d.q_learning_rate, 'Q-learning step size alpha of a '
+              'state-action\'s first update in a re-solve; its n-th is alpha / (1 + alpha '
+              '(n - 1)), a running mean in which the table learned so far weighs 1 / alpha - '
+              '1 samples (solver q_learning)', low=1e-6, high=1.0),
         Param('q_exploration_initial_eps', d.q_exploration_initial_eps, 'Q-learning '
               'epsilon-greedy exploration rate at the start of each re-solve', low=0.0,
               high=1.0),
@@ -105,7 +113,11 @@ def _parameters():
         Param('q_exploration_fraction', d.q_exploration_fraction, 'Share of a re-solve\'s '
               'q_learning_steps over which the exploration rate decays linearly from the '
               'initial to the final epsilon', low=0.0, high=1.0),
+        Param('q_learning_envs', d.q_learning_envs, 'Q-learning robots learning side by '
+              'side; q_learning_steps counts the transitions of all of them', low=1,
+              high=65536),
         Param('seed', d.seed, 'Seed of the Q-learning agent', low=0, high=2**31 - 1),
+        *localization.PARAMS,
     ]
 
 
@@ -123,12 +135,15 @@ class DecisionNode(Node):
         self._in_plan = None
         self._in_pose = None
         self._in_scans = []
+        self._dropped_scans = 0
         self._params_changed = False
         self.last_status = {}
         self._last_marker = -math.inf
         self._last_status = -math.inf
 
         self.params = ParameterSet(self, _parameters(), on_change=self._on_params)
+        self.drops = DropLog(self.get_logger())
+        self.localization = MapPose(self, self.params, self.drops.drop)
         self.decider = Decider(DeciderSettings.from_dict(self.params.values))
         self.route_pub = self.create_publisher(Path, 'route', RELIABLE)
         self.status_pub = self.create_publisher(String, 'decision_status', RELIABLE)
@@ -148,11 +163,11 @@ class DecisionNode(Node):
         self._wake.set()
 
     def roadmap_callback(self, msg):
-        try:
-            nodes, edges = markers_to_graph(msg)
-        except ValueError as exc:
-            self.get_logger().error(f'ignoring roadmap: {exc}')
+        reason = check_roadmap_markers(msg, self.params['frame_id'])
+        if reason is not None:
+            self.drops.drop('roadmap', reason)
             return
+        nodes, edges = markers_to_graph(msg)
         with self._lock:
             self._in_roadmap = (nodes, edges)
         self._wake.set()
@@ -163,30 +178,33 @@ class DecisionNode(Node):
         self._wake.set()
 
     def plan_callback(self, msg):
-        frame = self.params['frame_id']
-        if msg.header.frame_id and msg.header.frame_id != frame:
-            self.get_logger().error(f'ignoring plan in frame "{msg.header.frame_id}": '
-                                    f'expected "{frame}"')
-            return
-        points = msg_to_points(msg)
-        if not np.isfinite(points).all():
-            self.get_logger().error('ignoring plan with non-finite points')
+        reason = check_path(msg, self.params['frame_id'])
+        if reason is not None:
+            self.drops.drop('plan', reason)
             return
         with self._lock:
-            self._in_plan = points
+            self._in_plan = msg_to_points(msg)
         self._wake.set()
 
     def odom_callback(self, msg):
-        pose = np.array(pose_xy_yaw(msg.pose.pose))
-        if not np.isfinite(pose).all():
-            self.get_logger().warning('ignoring odom with a non-finite pose',
-                                      throttle_duration_sec=2.0)
+        reason = self.localization.odometry(msg)
+        if reason is not None:
+            self.drops.drop('odom', f'{reason}; keeping the last good pose')
             return
+        pose = self.localization.pose()
+        if pose is None:
+            return  # no map-frame pose yet
         with self._lock:
-            self._in_pose = pose
+            self._in_pose = np.array(pose[:3])
         self._wake.set()
 
     def scan_callback(self, msg):
+        reason = check_laser_scan(msg)
+        if reason is not None:
+            self.drops.drop('scan', reason)
+            with self._lock:
+                self._dropped_scans += 1
+            return
         # Placed at the latest pose (None before the first odom); the decider checks it.
         with self._lock:
             pose = None if self._in_pose is None else self._in_pose.copy()
@@ -207,7 +225,10 @@ class DecisionNode(Node):
             try:
                 self._step()
             except Exception as exc:  # a bad input must never kill the worker
-                self.get_logger().error(f'decision step failed: {exc!r}')
+                if not self.context.ok():
+                    break           # shut down mid-step (SIGTERM): publishing failed
+                self.get_logger().error(f'decision step failed: {exc!r}',
+                                        throttle_duration_sec=5.0)
 
     def _step(self):
         with self._lock:
@@ -217,12 +238,17 @@ class DecisionNode(Node):
             pose = self._in_pose
             scans, self._in_scans = self._in_scans, []
             changed, self._params_changed = self._params_changed, False
+            dropped_scans = self._dropped_scans
         grid = None
         if grid_msg is not None:
+            # Checked here, off the executor: a large map takes a while.
+            reason = check_occupancy_grid(grid_msg, self.params['frame_id'])
             try:
-                grid = msg_to_grid(grid_msg)
+                grid = msg_to_grid(grid_msg) if reason is None else None
             except ValueError as exc:
-                self.get_logger().error(f'ignoring map: {exc}')
+                reason = f'malformed map: {exc}'
+            if reason is not None:
+                self.drops.drop('map', reason)
         settings = DeciderSettings.from_dict(self.params.values) if changed else None
         decision = self.decider.step(self.get_clock().now().nanoseconds * 1e-9,
                                      settings=settings, roadmap=roadmap, grid=grid,
@@ -233,6 +259,8 @@ class DecisionNode(Node):
             self.route_pub.publish(path_to_msg(decision.route, frame,
                                                self.get_clock().now().to_msg()))
         status = decision.status
+        if status is not None and 'rejected_scans' in status:
+            status['rejected_scans'] += dropped_scans      # and those dropped here
         # odom comes at 50 Hz: publish what changed, and a heartbeat.
         if status is not None and (decision.stopped or status != self.last_status
                                    or time.monotonic() - self._last_status > STATUS_PERIOD):
@@ -245,9 +273,15 @@ class DecisionNode(Node):
     def _log(self, decision):
         logger = self.get_logger()
         for level, text in decision.notes:
-            (logger.info if level == 'info' else logger.warning)(text)
+            # rclpy fixes a call site's severity at its first call: one line per level.
+            if level == 'info':
+                logger.info(text)
+            else:
+                logger.warning(text)
         for problem in decision.rejected:
-            logger.warning(f'ignoring garbage scan: {problem}', throttle_duration_sec=2.0)
+            self.drops.drop('scan', problem)
+        for what, problem in decision.ignored:
+            self.drops.drop(what, problem)
 
     def _publish_beliefs(self, frame):
         wall = time.monotonic()
