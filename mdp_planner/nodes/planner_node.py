@@ -4,7 +4,8 @@ Subscribes ``map``, ``roadmap``, ``keepout_mask`` (latched), the robot's map-fra
 (TF or ``amcl_pose`` moved on by ``odom``: :mod:`~mdp_planner.nodes.localization`),
 ``initialpose`` and ``goal_pose``; publishes a nav_msgs/Path (latched) for every goal, an
 empty one with a logged error for a goal it cannot plan to, and serves ``get_plan``
-(nav_msgs/srv/GetPlan).
+(nav_msgs/srv/GetPlan), Nav2's ``compute_path_to_pose`` (nav2_msgs/action/ComputePathToPose,
+when nav2_msgs imports) and ``~/clear_goal`` (std_srvs/srv/Trigger: forget the goal).
 Every message is checked where it arrives; a bad one is dropped with a throttled log line
 and nothing is half-applied. All planning runs in one worker thread: callbacks only check
 and hand over, so the executor never waits for a plan.
@@ -25,10 +26,14 @@ from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, Quaternion
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry, Path
 from nav_msgs.srv import GetPlan
+from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import Header
+from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from mdp_planner.core.global_planner import GRAPHS, GlobalPlanner, Plan, PlanSettings
@@ -49,6 +54,13 @@ from mdp_planner.nodes.validation import (DropLog, check_frame, check_occupancy_
                                           check_roadmap_markers)
 from mdp_planner.package_paths import DEFAULT_START_POSE
 
+try:
+    from nav2_msgs.action import ComputePathToPose
+    NAV2_MSGS_ERROR = ''
+except ImportError as exc:  # a pip-only set-up whose interface build failed
+    ComputePathToPose = None
+    NAV2_MSGS_ERROR = str(exc)
+
 START_GRACE = 2.0  # [s wall] a goal waits this long after start-up for the first robot pose
 
 
@@ -57,6 +69,12 @@ def _check_start(value):
         return 'must be [x, y] or [x, y, yaw] (m, m, rad)'
     if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in value):
         return 'must hold finite numbers'
+    return None
+
+
+def _check_planner_ids(value):
+    if not all(isinstance(v, str) and v.strip() for v in value):
+        return 'must be a list of non-empty names'
     return None
 
 
@@ -93,6 +111,12 @@ PARAMS = [
     Param('seed', 0, 'Random seed of the PSO smoothing', low=0, high=2**31 - 1),
     Param('start', list(DEFAULT_START_POSE), 'Start pose [x, y, yaw] (m, m, rad) used while '
           'no map-frame robot pose and no initialpose has arrived', check=_check_start),
+    Param('planning_timeout', 5.0, 'compute_path_to_pose: a goal with no plan after this long '
+          '[s, wall clock] ends with error code TIMEOUT', low=0.01, high=3600.0),
+    Param('planner_ids', ['GridBased'], 'compute_path_to_pose: planner_id values answered '
+          '(an empty planner_id always is; any other is INVALID_PLANNER, as in Nav2). '
+          "GridBased is the id Nav2's default behaviour trees ask for",
+          check=_check_planner_ids),
     *localization.PARAMS,
 ]
 SETTINGS = {f.name for f in fields(PlanSettings)}
@@ -185,8 +209,10 @@ class PlannerNode(Node):
     empty Path. Until a roadmap arrives it plans on the 8-connected grid.
 
     ``get_plan`` plans from the request's start to its goal without touching ``plan``;
-    :meth:`request_plan` is the same planning call for any other server (a Nav2
-    ComputePathToPose action).
+    ``compute_path_to_pose`` does the same through :meth:`request_plan` with Nav2's result
+    (path, planning_time, error_code, error_msg), ``planning_timeout`` and cancel.
+    ``~/clear_goal`` forgets the current goal (no replan of it on a new map) and publishes
+    an empty plan: the way to stop a goal given on ``goal_pose``.
     """
 
     def __init__(self, **kwargs):
@@ -199,6 +225,8 @@ class PlannerNode(Node):
         self._goal_taken = 0        # goals the worker has seen
         self._goal_waiting = False  # the current goal waits for a map or a robot pose
         self._requests = []         # queued PlanRequests, answered first come first served
+        self._clears = []           # clear_goal Futures the worker has not answered yet
+        self._actions = {}          # compute_path_to_pose goal id -> its request's Future
         self._replan = False
         self._stop = False
         self._pose_seen = False     # the map-frame robot pose has been there
@@ -231,6 +259,19 @@ class PlannerNode(Node):
         self.create_subscription(PoseStamped, 'goal_pose', self.goal_callback, RELIABLE)
         self.create_service(GetPlan, 'get_plan', self.get_plan_callback,
                             callback_group=self._requests_group)
+        self.create_service(Trigger, '~/clear_goal', self.clear_goal_callback,
+                            callback_group=self._requests_group)
+        self.compute_path_server = None
+        if ComputePathToPose is None:
+            self.get_logger().error(
+                f'nav2_msgs cannot be imported ({NAV2_MSGS_ERROR}): compute_path_to_pose is '
+                'not served. Build it with `make` (mdp_planner/tools/build_interfaces.py) or '
+                'source a ROS 2 distro with nav2_msgs; goal_pose and get_plan work without it.')
+        else:
+            self.compute_path_server = ActionServer(
+                self, ComputePathToPose, 'compute_path_to_pose', self.compute_path_callback,
+                cancel_callback=self.compute_path_cancel_callback,
+                callback_group=self._requests_group)
         self._started = time.monotonic()
         self._worker = threading.Thread(target=self._run, name='planner', daemon=True)
         self._worker.start()
@@ -346,6 +387,91 @@ class PlannerNode(Node):
         response.plan = outcome.path
         return response
 
+    async def clear_goal_callback(self, request, response):
+        """std_srvs/srv/Trigger ``~/clear_goal``: forget the goal, publish an empty plan.
+
+        Answered once the worker has published the empty plan (after any plan it was
+        making), so a caller that hears the answer has the empty plan on ``plan``. A new
+        map, roadmap or parameter set replans nothing until the next goal.
+        """
+        future = Future()
+        with self._cond:
+            goal, self._goal = self._goal, None
+            self._goal_taken = self._goal_seq   # a goal not reached yet is dropped too
+            self._clears.append(future)
+            self._cond.notify()
+        response.success = True
+        response.message = await future
+        if goal is not None and not goal.error:
+            response.message = (f'goal ({goal.xy_yaw[0]:.3f}, {goal.xy_yaw[1]:.3f}) dropped; '
+                                + response.message)
+        self.get_logger().info(f'clear_goal: {response.message}')
+        return response
+
+    async def compute_path_callback(self, handle):
+        """nav2_msgs ComputePathToPose: a plan through :meth:`request_plan`, Nav2's result.
+
+        ``use_start`` false plans from the robot's pose; a ``planner_id`` other than '' or
+        one of ``planner_ids`` is INVALID_PLANNER. Succeeded with the path and
+        ``planning_time``; aborted with an empty path, Nav2's error code and the reason
+        (TIMEOUT after ``planning_timeout``); canceled on a cancel request.
+        """
+        goal = handle.request
+        timeout = self.params['planning_timeout']
+        if goal.planner_id and goal.planner_id not in self.params['planner_ids']:
+            outcome = PlanOutcome(self._path(()), code='invalid_planner', error=(
+                f'planner_id "{goal.planner_id}" is not one of planner_ids '
+                f'{list(self.params["planner_ids"])} (or empty)'))
+            self.get_logger().error(f'compute_path_to_pose: {outcome.error}')
+        else:
+            future = self.request_plan(goal.goal, goal.start if goal.use_start else None,
+                                       timeout=timeout, source='compute_path_to_pose')
+            key = bytes(handle.goal_id.uuid)
+            self._actions[key] = future
+            expired = []
+
+            def expire():
+                # Wakes the await below; the worker skips a request whose Future is
+                # cancelled, and a plan it finishes later is dropped.
+                timer.cancel()
+                expired.append(True)
+                future.cancel()
+            # Wall clock: planning takes wall time, and sim time may stand still.
+            timer = self.create_timer(timeout, expire, callback_group=self._requests_group,
+                                      clock=Clock(clock_type=ClockType.STEADY_TIME))
+            try:
+                outcome = await future
+            finally:
+                self.destroy_timer(timer)
+                del self._actions[key]
+            if handle.is_cancel_requested:
+                self.get_logger().info('compute_path_to_pose: canceled')
+                handle.canceled()
+                return ComputePathToPose.Result()
+            if expired or outcome is None:
+                outcome = PlanOutcome(self._path(()), code='timeout', error=(
+                    f'no plan within planning_timeout {timeout} s'), planning_time=timeout)
+                self.get_logger().error(f'compute_path_to_pose: {outcome.error}')
+        codes = ComputePathToPose.Result
+        result = codes(
+            path=outcome.path, error_msg=outcome.error,
+            planning_time=Duration(nanoseconds=int(outcome.planning_time * 1e9)).to_msg(),
+            error_code=getattr(codes, outcome.code.upper(), codes.UNKNOWN) if outcome.code
+            else codes.NONE)
+        if outcome.ok:
+            handle.succeed()
+        else:
+            handle.abort()
+        return result
+
+    def compute_path_cancel_callback(self, handle):
+        """Accept a cancel of a goal still planning; its execute then answers canceled."""
+        future = self._actions.get(bytes(handle.goal_id.uuid))
+        if future is None:
+            return CancelResponse.REJECT
+        future.cancel()
+        return CancelResponse.ACCEPT
+
     def _on_params(self, names):
         self._post(_replan=True)
 
@@ -354,12 +480,13 @@ class PlannerNode(Node):
         while True:
             with self._cond:
                 while not (self._stop or self._inbox or self._requests or self._replan
-                           or self._goal_seq != self._goal_taken):
+                           or self._clears or self._goal_seq != self._goal_taken):
                     self._cond.wait()
                 if self._stop:
                     break
                 inbox, self._inbox = self._inbox, {}
                 requests, self._requests = self._requests, []
+                clears, self._clears = self._clears, []
                 goal = self._goal
                 fresh = self._goal_seq - self._goal_taken
                 self._goal_taken = self._goal_seq
@@ -375,6 +502,8 @@ class PlannerNode(Node):
                                         f'{exc}')
             for request in requests:
                 self._answer(request)
+            if clears:
+                self._clear(clears)
             if goal is not None and (fresh or replan):
                 self._superseded(fresh - 1 + (fresh > 0 and self._goal_waiting))
                 try:
@@ -384,9 +513,25 @@ class PlannerNode(Node):
                     self._publish(np.zeros((0, 2)), None, force=fresh > 0)
         with self._cond:
             requests, self._requests = self._requests, []
+            clears, self._clears = self._clears, []
         for request in requests:
             request.future.set_result(PlanOutcome(self._path(()), code='unknown',
                                                   error='planner_node is shutting down'))
+        for future in clears:
+            future.set_result('planner_node is shutting down')
+
+    def _clear(self, futures):
+        """Answer clear_goal calls: the goal is gone (taken in the callback); empty plan."""
+        self._goal_waiting = False
+        try:
+            self._publish(np.zeros((0, 2)), None, force=True)
+            message = 'empty plan published'
+        except Exception as exc:  # the worker must survive anything
+            message = f'publishing the empty plan failed: {type(exc).__name__}: {exc}'
+            self.get_logger().error(message)
+        for future in futures:
+            future.set_result(message)
+        self._answered.trigger()
 
     def _superseded(self, count: int):
         if count > 0:
@@ -465,6 +610,8 @@ class PlannerNode(Node):
 
     def _answer(self, request: PlanRequest):
         """Answer one queued request (its Future) and wake the executor."""
+        if request.future.cancelled():
+            return  # canceled or timed out while queued: nobody waits for it
         try:
             if time.monotonic() > request.deadline:
                 outcome = PlanOutcome(self._path(()), code='timeout',
@@ -546,6 +693,8 @@ class PlannerNode(Node):
         return True
 
     def destroy_node(self):
+        if self.compute_path_server is not None:
+            self.compute_path_server.destroy()
         if self._grace is not None:
             self._grace.cancel()
         with self._cond:
