@@ -36,6 +36,7 @@ from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.validation import DropLog, check_frame
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
 from mdp_planner.tools.record import RunRecord
+from mdp_planner.tools.topics import TAP_NAME
 
 STOPPED_SPEED = 0.02  # [m/s, rad/s] below this the robot counts as at rest
 ETA_WINDOW = 5.0  # [s] sim time over which the progress line averages the speed
@@ -55,8 +56,14 @@ def logger_name(namespace: str, node_name: str) -> str:
 class StackMonitor(Node):
     """Drive one goal through the stack and keep the record."""
 
-    def __init__(self, record: RunRecord, blockers=(), demo_blocker=False, goal_subscribers=1,
-                 planner_name='planner_node', **kwargs):
+    def __init__(self, record: RunRecord, blockers=(), demo_blocker=False, recorder='',
+                 planner_name='planner_node', goal_subscribers=None, **kwargs):
+        """Record into ``record``; send the goal once ``planner_name`` (and ``recorder``) hear it.
+
+        ``recorder`` names a node that must subscribe ``goal_pose`` before the goal goes out
+        (the stack's tap, so that a bag holds the goal). ``goal_subscribers`` is the old way
+        of saying so, by a count: 2 or more means the stack's tap (:data:`TAP_NAME`).
+        """
         super().__init__('stack_monitor', **kwargs)
         self.params = ParameterSet(self, [
             Param('goal_tolerance', 0.3, 'Distance to the goal [m] that counts as arrived',
@@ -74,8 +81,10 @@ class StackMonitor(Node):
         self.lock = threading.Lock()
         self.blockers = [list(b) for b in blockers]
         self.demo_blocker = demo_blocker
-        # The planner, and a recorder that must not miss the goal.
-        self.goal_subscribers = goal_subscribers
+        # Named, not counted: other nodes (navigator_node) subscribe goal_pose too.
+        if not recorder and goal_subscribers is not None and goal_subscribers >= 2:
+            recorder = TAP_NAME
+        self.goal_listeners = {planner_name} | ({recorder} if recorder else set())
         self.have_map = False
         self.pose = None
         self.goal_sent = False
@@ -207,12 +216,18 @@ class StackMonitor(Node):
     def timer_callback(self):
         if not self.goal_sent:
             ready = (self.have_map and self.pose is not None and self.record.roadmap is not None
-                     and self.goal_pub.get_subscription_count() >= self.goal_subscribers)
+                     and not self.missing_goal_listeners())
             if ready:
                 self.send_goal()
             return
         self._check_rejection()
         self.last_progress = self.progress_line()
+
+    def missing_goal_listeners(self) -> set:
+        """Names of the nodes that must hear the goal but do not subscribe ``goal_pose`` yet."""
+        heard = {info.node_name for info in
+                 self.get_subscriptions_info_by_topic(self.goal_pub.topic_name)}
+        return self.goal_listeners - heard
 
     def send_goal(self):
         """Publish the goal (and any blockers given up front)."""

@@ -19,7 +19,15 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSPro
 #: Graph plumbing, not the stack's data.
 SKIPPED = {'/rosout', '/parameter_events'}
 DISCOVERY_PERIOD = 0.2  # [s] wall time between looks at the graph
-DEPTH = 100  # messages a subscription may queue while a sink is busy
+# Messages a subscription may queue while the tap is busy or starved of CPU: 20 s of a
+# 50 Hz topic. At 100, a loaded machine lost seconds of odom (the reader's history
+# overwrites, whatever the publisher's depth).
+DEPTH = 1000
+DRAIN_QUIET = 0.3  # [s] wall time without a message that ends the drain at shutdown
+DRAIN_MAX = 3.0    # [s] wall time the drain may take at most
+#: Node name of the stack's own tap (``stack --bag`` / ``--foxglove``); the monitor waits
+#: for it among the ``goal_pose`` subscribers so that the bag holds the goal.
+TAP_NAME = 'stack_tap'
 
 
 def clock_ns(cdr: bytes) -> int:
@@ -66,6 +74,7 @@ class TopicTap(Node):
         self.sinks = list(sinks)
         self.wanted = {resolve(t, self.get_namespace()) for t in topics}
         self.now_ns = 0
+        self.received = 0  # messages handed to the sinks so far
         self.types = {}
         self._subs = {}
         self.discover()
@@ -102,6 +111,7 @@ class TopicTap(Node):
         is_clock = self.types[topic] == 'rosgraph_msgs/msg/Clock'
 
         def callback(data: bytes):
+            self.received += 1
             if is_clock:
                 self.now_ns = clock_ns(data)
             for sink in self.sinks:
@@ -110,26 +120,54 @@ class TopicTap(Node):
 
 
 def spin_tap(sinks, topics=(), name='topic_tap', duration: float = 0.0) -> None:
-    """Tap a running stack into ``sinks`` until Ctrl-C, or ``duration`` wall seconds [s]."""
+    """Tap a running stack into ``sinks`` until Ctrl-C, or ``duration`` wall seconds [s].
+
+    At Ctrl-C (SIGINT) it first takes what the subscriptions still hold, until no message
+    came for ``DRAIN_QUIET`` s: a tap that fell behind a fast sim would lose its tail.
+    """
+    import signal
+    import threading
     import time
 
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init()
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     tap = TopicTap(sinks, topics=topics, name=name)
     executor = SingleThreadedExecutor()
     executor.add_node(tap)
     t0 = time.monotonic()
     try:
-        while rclpy.ok() and (duration <= 0 or time.monotonic() - t0 < duration):
+        while (rclpy.ok() and not stop.is_set()
+               and (duration <= 0 or time.monotonic() - t0 < duration)):
             executor.spin_once(timeout_sec=0.1)
+        _drain(executor, tap)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        signal.signal(signal.SIGINT, previous)
         executor.remove_node(tap)
         tap.destroy_node()
         rclpy.try_shutdown()
+
+
+def _drain(executor, tap) -> None:
+    """Spin until ``tap`` heard nothing for DRAIN_QUIET s (DRAIN_MAX s at most)."""
+    import time
+
+    import rclpy
+
+    start = last = time.monotonic()
+    count = tap.received
+    while rclpy.ok() and time.monotonic() - last < DRAIN_QUIET:
+        if time.monotonic() - start > DRAIN_MAX:
+            return
+        executor.spin_once(timeout_sec=0.05)
+        if tap.received != count:
+            count, last = tap.received, time.monotonic()
 
 
 def main(argv=None):
@@ -154,7 +192,7 @@ def main(argv=None):
         from mdp_planner.tools.live_view import FoxgloveSink
         sinks.append(FoxgloveSink(port=args.foxglove_port))
     try:
-        spin_tap(sinks, name='stack_tap')
+        spin_tap(sinks, name=TAP_NAME)
     finally:
         for sink in sinks:
             sink.close()
