@@ -1,9 +1,10 @@
 """stack --bag: one recorded drive on tb3_sandbox, read back with rosbags alone.
 
 A watcher node in the test process keeps the plans and scans the stack published; the
-bag must hold every stack topic with its type, odom at its rate, one latched map, and the
-same plan and scans byte for byte once deserialised. ``render`` on the bag must agree
-with ``render`` on the JSON record of the same run.
+bag must hold every stack topic with its type (REP 105 /tf, /tf_static and amcl_pose
+included), odom at its rate, one latched map, and the same plan and scans byte for byte
+once deserialised. ``render`` on the bag must agree with ``render`` on the JSON record of
+the same run, both with the map-frame trajectory.
 """
 
 import sys
@@ -20,6 +21,7 @@ from sensor_msgs.msg import LaserScan
 from test_stack import run_while_spinning
 
 from mdp_planner.nodes.qos import LATCHED, SENSOR
+from mdp_planner.package_paths import DEFAULT_START_POSE
 
 TYPES = {
     '/map': 'nav_msgs/msg/OccupancyGrid', '/roadmap': 'visualization_msgs/msg/MarkerArray',
@@ -29,7 +31,11 @@ TYPES = {
     '/scan': 'sensor_msgs/msg/LaserScan', '/cmd_vel': 'geometry_msgs/msg/Twist',
     '/clock': 'rosgraph_msgs/msg/Clock', '/collisions': 'std_msgs/msg/UInt32',
     '/goal_pose': 'geometry_msgs/msg/PoseStamped', '/blockers': 'geometry_msgs/msg/PoseArray',
+    '/tf': 'tf2_msgs/msg/TFMessage', '/tf_static': 'tf2_msgs/msg/TFMessage',
+    '/amcl_pose': 'geometry_msgs/msg/PoseWithCovarianceStamped',
+    '/walker_poses': 'geometry_msgs/msg/PoseArray',
 }
+LATCHED_TOPICS = ('/map', '/roadmap', '/plan', '/tf_static', '/amcl_pose')
 ODOM_RATE = 50.0  # [Hz] sim_node's odom_rate in config/params.yaml
 
 
@@ -78,8 +84,9 @@ def test_bag_holds_every_topic_with_its_type_and_qos(drive):
         assert connections[topic].msgdef.data.strip()
     assert 'MSG: nav_msgs/MapMetaData' in connections['/map'].msgdef.data
     assert len(messages['/map']) == 1
-    qos = connections['/map'].ext.offered_qos_profiles
-    assert qos and all(q.durability == QosDurability.TRANSIENT_LOCAL for q in qos)
+    for topic in LATCHED_TOPICS:
+        qos = connections[topic].ext.offered_qos_profiles
+        assert qos and all(q.durability == QosDurability.TRANSIENT_LOCAL for q in qos), topic
     assert connections['/odom'].ext.offered_qos_profiles[0].durability == QosDurability.VOLATILE
     # Header stamps are the sim's own times (bag times are the recorder's latest clock).
     # On a loaded machine the sim's 10-deep reliable queue can overwrite a few messages
@@ -89,6 +96,14 @@ def test_bag_holds_every_topic_with_its_type_and_qos(drive):
     assert np.median(np.diff(odom_t)) == pytest.approx(1.0 / ODOM_RATE)
     assert len(odom_t) >= 0.7 * ODOM_RATE * (odom_t[-1] - odom_t[0])
     assert len(messages['/goal_pose']) == 1
+    # REP 105: the static lidar mount, and both links of map -> odom -> base_link on /tf.
+    static = [(tf.header.frame_id, tf.child_frame_id)
+              for _, m in messages['/tf_static'] for tf in m.transforms]
+    assert ('base_link', 'base_scan') in static
+    links = {(tf.header.frame_id, tf.child_frame_id) for _, m in messages['/tf']
+             for tf in m.transforms}
+    assert {('map', 'odom'), ('odom', 'base_link')} <= links
+    assert messages['/amcl_pose'] and messages['/amcl_pose'][0][1].header.frame_id == 'map'
 
 
 def test_bag_messages_are_what_was_published(drive):
@@ -99,9 +114,12 @@ def test_bag_messages_are_what_was_published(drive):
     bagged = [(p.pose.position.x, p.pose.position.y) for p in messages['/plan'][0][1].poses]
     assert bagged == published
     by_stamp = {(m.header.stamp.sec, m.header.stamp.nanosec): m for _, m in messages['/scan']}
-    # Scans are best effort for every subscriber: compare the ones both received.
-    both = [m for m in seen['scans'] if (m.header.stamp.sec, m.header.stamp.nanosec) in by_stamp]
-    assert len(both) >= 0.5 * len(seen['scans'])
+    # Scans are best effort for every subscriber: compare the ones both received, since the
+    # recorder listened (its process may start seconds after the sim on a loaded machine).
+    first = min(by_stamp)
+    heard = [m for m in seen['scans'] if (m.header.stamp.sec, m.header.stamp.nanosec) >= first]
+    both = [m for m in heard if (m.header.stamp.sec, m.header.stamp.nanosec) in by_stamp]
+    assert len(both) >= 0.5 * len(heard)
     scan = both[len(both) // 2]
     match = by_stamp[(scan.header.stamp.sec, scan.header.stamp.nanosec)]
     assert match.header.frame_id == scan.header.frame_id
@@ -122,5 +140,48 @@ def test_render_on_the_bag_matches_render_on_the_record(drive):
     assert b['driven length [m]'] == pytest.approx(a['driven length [m]'], rel=0.03), (a, b)
     assert b['success'] and b['collisions'] == a['collisions'], (a, b)
     assert b['route changes'] == a['route changes'], (a, b)
+    # Both trajectories are map-frame (odom starts at zero and drifts): from the start pose
+    # to within the goal tolerance of the goal, and ending at the same place.
+    for record in (from_json, from_bag):
+        assert np.allclose(record.trajectory[0][1:3], DEFAULT_START_POSE[:2], atol=0.02)
+        assert np.hypot(*np.subtract(record.trajectory[-1][1:3], record.goal[:2])) <= 0.3
+    assert np.allclose(from_bag.trajectory[-1][1:3], from_json.trajectory[-1][1:3], atol=0.02)
     render(from_bag, str(tmp / 'bag.png'), grid)
     assert (tmp / 'bag.png').stat().st_size > 10_000
+
+
+def test_map_frame_poses_follow_map_to_odom_and_never_take_odom_as_map():
+    from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
+    from nav_msgs.msg import Odometry
+    from tf2_msgs.msg import TFMessage
+
+    from mdp_planner.nodes.conversions import yaw_to_quaternion
+    from mdp_planner.tools.bag import MapFramePoses
+
+    def odom(x, y, yaw, frame='odom'):
+        msg = Odometry()
+        msg.header.frame_id = frame
+        msg.pose.pose.position.x, msg.pose.pose.position.y = x, y
+        msg.pose.pose.orientation = yaw_to_quaternion(yaw)
+        return msg
+
+    poses = MapFramePoses()
+    assert poses.odometry(odom(1.0, 0.0, 0.0)) is None  # no fix yet
+    # amcl_pose says the robot (odom (1, 0, 0)) is at map (-2, -0.5, pi/2).
+    fix = PoseWithCovarianceStamped()
+    fix.header.frame_id = 'map'
+    fix.pose.pose.position.x, fix.pose.pose.position.y = -2.0, -0.5
+    fix.pose.pose.orientation = yaw_to_quaternion(np.pi / 2)
+    poses.fix(fix)
+    # One metre further along odom's x is one metre along the map's y.
+    np.testing.assert_allclose(poses.odometry(odom(2.0, 0.0, 0.0)), (-2.0, 0.5, np.pi / 2),
+                               atol=1e-9)
+    assert poses.odometry(odom(2.0, 0.0, 0.0, frame='map')) is None
+    # /tf's map -> odom wins over amcl_pose from then on.
+    tf = TransformStamped()
+    tf.header.frame_id, tf.child_frame_id = 'map', 'odom'
+    tf.transform.translation.x = 10.0
+    tf.transform.rotation.w = 1.0
+    poses.transforms(TFMessage(transforms=[tf]))
+    poses.fix(fix)
+    np.testing.assert_allclose(poses.odometry(odom(2.0, 1.0, 0.3)), (12.0, 1.0, 0.3), atol=1e-9)

@@ -22,6 +22,9 @@ from rosbags.interfaces import QosTime
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_grid, msg_to_points,
+                                           pose_xy_yaw, quaternion_to_yaw)
+from mdp_planner.nodes.localization import compose, inverse
 from mdp_planner.tools.record import RunRecord
 
 BAG_VERSION = 8            # rosbag2 metadata version of ROS 2 Jazzy
@@ -116,19 +119,22 @@ def bag_settings(path) -> dict:
 def read_bag(path):
     """A bag of a run as ``(RunRecord, OccupancyGrid or None)``: what the monitor would record.
 
-    Plans, routes, odometry (sim time [s], map frame [m]), blockers and collisions come
-    from their topics, the map from ``map``; start, goal and the arrival rule follow the
-    settings ``stack --bag`` stored, else the first odometry and the last ``goal_pose``.
+    Plans, routes, blockers, walkers and collisions come from their topics, the map from
+    ``map``. The trajectory (sim time [s], map frame [m, rad]) is each ``odom`` pose moved
+    into the map frame by the latest ``map -> odom`` on ``/tf`` (or, in a bag without it,
+    by ``amcl_pose``), as the monitor's MapPose does; poses before the first map-frame fix
+    are left out. Start, goal and the arrival rule follow the settings ``stack --bag``
+    stored, else the first pose and the last ``goal_pose``.
     """
-    from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_grid,
-                                               msg_to_points, pose_xy_yaw)
-
     settings = bag_settings(path)
     store = typestore()
     record = RunRecord(map=settings.get('map', ''), start=settings.get('start'),
                        goal=settings.get('goal'),
                        goal_tolerance=settings.get('goal_tolerance', 0.3),
                        blocker_size=settings.get('blocker_size', 0.5))
+    record.set_walkers(settings.get('walkers', []))
+    poses = MapFramePoses(settings.get('frame_id', 'map'),
+                          settings.get('odom_frame_id', 'odom'))
     grid = None
     goal_time = settings.get('goal_time')
     with Reader(path) as reader:
@@ -150,12 +156,19 @@ def read_bag(path):
             elif topic == 'blockers':
                 record.blockers.append({'t': t, 'poses': [[p.position.x, p.position.y]
                                                           for p in msg.poses]})
+            elif topic == 'walker_poses':
+                stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+                record.add_walker_poses(stamp, [pose_xy_yaw(p) for p in msg.poses])
             elif topic == 'goal_pose':
                 x, y, yaw = pose_xy_yaw(msg.pose)
                 record.goal = record.goal or [x, y, yaw]
                 goal_time = t if goal_time is None else goal_time
+            elif topic == 'tf' and conn.msgtype == 'tf2_msgs/msg/TFMessage':
+                poses.transforms(msg)
+            elif topic == 'amcl_pose':
+                poses.fix(msg)
             elif topic == 'odom':
-                _add_odom(record, msg, t, goal_time, pose_xy_yaw)
+                _add_odom(record, msg, poses.odometry(msg), t, goal_time)
     record.goal_time = goal_time
     record.wall_time = settings.get('wall_time', 0.0)
     record.start = record.start or (record.trajectory[0][1:4] if record.trajectory else
@@ -164,11 +177,50 @@ def read_bag(path):
     return record, grid
 
 
-def _add_odom(record, msg, t, goal_time, pose_xy_yaw):
-    """One odometry message into ``record``, with the monitor's arrival rule."""
-    x, y, yaw = pose_xy_yaw(msg.pose.pose)
-    if not all(math.isfinite(v) for v in (x, y, yaw)):
+class MapFramePoses:
+    """Map-frame robot poses [m, rad] from bagged messages: ``map -> odom`` ∘ each odom pose.
+
+    ``map -> odom`` is the latest one on ``/tf`` (tf2's lookup at time zero); until the bag
+    has one, ``amcl_pose`` (in ``map_frame``) with the odometry pose of that moment. Odometry
+    in any frame other than ``odom_frame`` is never taken for a pose.
+    """
+
+    def __init__(self, map_frame: str = 'map', odom_frame: str = 'odom'):
+        self.map_frame, self.odom_frame = map_frame, odom_frame
+        self.map_odom = None   # (x, y, yaw) of odom in the map frame
+        self.from_tf = False   # map -> odom came from /tf: amcl_pose is not needed
+        self.odom = None       # the latest odometry pose (x, y, yaw) in odom_frame
+
+    def transforms(self, msg) -> None:
+        """Take ``map -> odom`` from a tf2_msgs/TFMessage, if it holds one."""
+        for tf in msg.transforms:
+            if tf.header.frame_id == self.map_frame and tf.child_frame_id == self.odom_frame:
+                t = tf.transform.translation
+                self.map_odom = (t.x, t.y, quaternion_to_yaw(tf.transform.rotation))
+                self.from_tf = True
+
+    def fix(self, msg) -> None:
+        """A PoseWithCovarianceStamped fix: ``map -> odom`` from it and the latest odometry."""
+        if self.from_tf or self.odom is None or msg.header.frame_id != self.map_frame:
+            return
+        self.map_odom = compose(pose_xy_yaw(msg.pose.pose), inverse(self.odom))
+
+    def odometry(self, msg):
+        """The map-frame pose (x, y, yaw) of an Odometry message, or None (no fix yet)."""
+        if msg.header.frame_id != self.odom_frame:
+            return None
+        pose = pose_xy_yaw(msg.pose.pose)
+        if not all(math.isfinite(v) for v in pose):
+            return None
+        self.odom = pose
+        return None if self.map_odom is None else compose(self.map_odom, pose)
+
+
+def _add_odom(record, msg, pose, t, goal_time):
+    """One odometry message, its map-frame ``pose``, into ``record`` with the arrival rule."""
+    if pose is None or not all(math.isfinite(v) for v in pose):
         return
+    x, y, yaw = pose
     v = math.hypot(msg.twist.twist.linear.x, msg.twist.twist.linear.y)
     record.add_pose(t, x, y, yaw, v)
     record.sim_time = t
