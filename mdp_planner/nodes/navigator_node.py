@@ -7,7 +7,9 @@ A goal is checked (map frame, finite), published on ``goal_pose`` and followed t
 to send (``feedback_rate`` Hz, wall clock) and how the goal ends. Cancel, and an abort for
 no progress or a blocked robot, stop the robot with an empty Path on ``route`` (on which
 controller_node stops at once) and on ``plan`` (the stack's stop: decision_node forgets the
-goal and publishes an empty route itself, never again a route to the stopped goal).
+goal and publishes an empty route itself, never again a route to the stopped goal). The
+empty plan comes from planner_node's ``~/clear_goal``, so that the planner forgets the goal
+too (else a new map would replan it); without that service, from this node.
 A newer goal preempts (aborts) the current one. Without nav2_msgs the node logs why and
 serves nothing; the rest of the stack runs as before.
 """
@@ -29,6 +31,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from rclpy.time import Time
 from std_msgs.msg import UInt32
+from std_srvs.srv import Trigger
 
 from mdp_planner.core.navigation import (ABORTED, CANCELED, SUCCEEDED, Navigation,
                                          NavigatorSettings, Outcome, ends_near, invalid_goal)
@@ -49,6 +52,7 @@ except ImportError as exc:  # a pip-only set-up whose interface build failed
     NAV2_MSGS_ERROR = str(exc)
 
 ECHO_WAIT = 0.5  # [s wall] a new goal waits at most this long for our own stop to come back
+CLEAR_WAIT = 5.0  # [s wall] ... and this long for planner_node to answer clear_goal
 # Lines logged from now on only: an error from before a goal is no reason for it.
 ROSOUT_NEW = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
@@ -123,6 +127,7 @@ class NavigatorNode(Node):
         self._goal_echoes = 0       # goals published and not yet heard back
         self._stop_pending = False  # a stop is out and decision_node has not answered it
         self._stopped_goal = None   # (x, y) of a goal stopped by us; its replans are stopped
+        self._clearing = None       # the pending clear_goal call of the last stop
         self.server = None
         if NavigateToPose is None:
             self.get_logger().error(
@@ -131,6 +136,7 @@ class NavigatorNode(Node):
                 'source a ROS 2 distro with nav2_msgs; the rest of the stack runs without it.')
             return
         self.planner_logger = logger_name(self.get_namespace(), self.params['planner_node_name'])
+        self._clear_client = self._make_clear_client()
         self.goal_pub = self.create_publisher(PoseStamped, 'goal_pose', RELIABLE)
         self._stop_pub = self.create_publisher(Path, 'plan', LATCHED)
         self._route_stop_pub = self.create_publisher(Path, 'route', RELIABLE)
@@ -155,6 +161,9 @@ class NavigatorNode(Node):
         return self.create_timer(1.0 / self.params['feedback_rate'], self.timer_callback,
                                  clock=Clock(clock_type=ClockType.STEADY_TIME))
 
+    def _make_clear_client(self):
+        return self.create_client(Trigger, f"{self.params['planner_node_name']}/clear_goal")
+
     def _settings(self) -> NavigatorSettings:
         return NavigatorSettings.from_dict(self.params.values)
 
@@ -169,6 +178,8 @@ class NavigatorNode(Node):
         if 'planner_node_name' in names:
             self.planner_logger = logger_name(self.get_namespace(),
                                               self.params['planner_node_name'])
+            self.destroy_client(self._clear_client)
+            self._clear_client = self._make_clear_client()
 
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
@@ -334,6 +345,9 @@ class NavigatorNode(Node):
     # ------------------------------------------------------------------ outputs
     def _send_goal(self, goal: _Goal):
         """Publish the goal once the planner listens and our last stop has come back."""
+        if (self._clearing is not None and not self._clearing.done()
+                and time.monotonic() - self._stop_time < CLEAR_WAIT):
+            return  # the planner's worker is busy: it would plan this goal no sooner
         if self._echoes['plan'] and time.monotonic() - self._stop_time < ECHO_WAIT:
             return
         if self.goal_pub.get_subscription_count() == 0:
@@ -352,22 +366,35 @@ class NavigatorNode(Node):
         goal.sent = True
 
     def _stop_robot(self, goal_xy, why: str):
-        """Publish an empty plan: decision_node empties the route, the controller stops."""
-        msg = self._empty_path()
+        """Empty the plan: decision_node empties the route; an empty route stops the controller.
+
+        planner_node's clear_goal publishes the empty plan (and forgets the goal); without
+        that service, this node publishes it.
+        """
         self._echoes['plan'] += 1
         self._stop_time = time.monotonic()
-        self._stop_pub.publish(msg)
+        via_planner = self._clear_client.service_is_ready()
+        if via_planner:
+            self._clearing = self._clear_client.call_async(Trigger.Request())
+            # The empty plan went out before the answer: its echo is due from now.
+            self._clearing.add_done_callback(lambda _: setattr(self, '_stop_time',
+                                                               time.monotonic()))
+        else:
+            self._stop_pub.publish(self._empty_path())
         # The controller stops on an empty route at once; the empty plan above (heard by
         # decision_node, whose worker may be busy) keeps a route for this goal from coming.
         self._publish_empty_route()
         self._stop_pending = True
         # A publisher created now is heard only after discovery (a second or more under
         # load): the next stop goes out on one made now, the used one keeps this stop.
-        self._used_stop_pubs.append(self._stop_pub)
-        self._stop_pub = self.create_publisher(Path, 'plan', LATCHED)
+        if not via_planner:
+            self._used_stop_pubs.append(self._stop_pub)
+            self._stop_pub = self.create_publisher(Path, 'plan', LATCHED)
         self._route_stop_pub = self.create_publisher(Path, 'route', RELIABLE)
         self._stopped_goal = tuple(goal_xy)
-        self.get_logger().info(f'stopping the robot ({why}): empty route and plan published')
+        plan = 'asked of planner_node (clear_goal)' if via_planner else 'published'
+        self.get_logger().info(f'stopping the robot ({why}): empty route published, empty '
+                               f'plan {plan}')
 
     def _empty_path(self) -> Path:
         msg = Path()
