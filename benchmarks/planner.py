@@ -11,7 +11,8 @@ Four parts, each compared side by side in one run against its anchor:
 2. ros: goal_pose -> plan latency through ROS (planner_node in this process, a separate
    node publishing goals and timing the plan's arrival), p50 / p99 over 200 goals on
    depot (5k-node roadmap) and warehouse (20k-node roadmap); beside it the ``get_plan``
-   service (nav_msgs/srv/GetPlan) round trip from the same client node, 200 requests.
+   service (nav_msgs/srv/GetPlan) round trip and the ``compute_path_to_pose`` action
+   (nav2_msgs, send goal -> result) from the same client node, 200 requests each.
 3. pso: our PSO against pyswarms ``GlobalBestPSO`` at equal evaluations (same swarm,
    same iterations, same weights) on f(x, y) = x^2 + y^2 + 1 and a 30-D sphere.
 4. smoothing: roadmap plan length (none / shortcut / PSO) over the 8-connected grid
@@ -267,9 +268,10 @@ def latency_row(name, rm, interface, lat, empty):
 
 
 def ros_latency(name, n_nodes, n_goals, n_requests):
-    """Run planner_node on map ``name``; time goal_pose -> plan and get_plan round trips.
+    """Run planner_node on map ``name``; time goal_pose -> plan and on-request round trips.
 
-    ``n_goals`` goals, then ``n_requests`` requests; one row for each interface.
+    ``n_goals`` goals, then ``n_requests`` get_plan requests and as many
+    compute_path_to_pose goals (when nav2_msgs imports); one row for each interface.
     """
     import rclpy
     from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
@@ -315,13 +317,15 @@ def ros_latency(name, n_nodes, n_goals, n_requests):
     amcl_pub = io.create_publisher(PoseWithCovarianceStamped, 'amcl_pose', LATCHED)
     goal_pub = io.create_publisher(PoseStamped, 'goal_pose', RELIABLE)
     client = io.create_client(GetPlan, 'get_plan')
+    action = compute_path_client(io)
     executors = IsolatedExecutors([planner, io])  # as the stack runs them in one process
     executors.start()
     try:
         deadline = time.monotonic() + 30
         while (goal_pub.get_subscription_count() == 0 or odom_pub.get_subscription_count() == 0
                or planner.plan_pub.get_subscription_count() == 0
-               or not client.service_is_ready()):
+               or not client.service_is_ready()
+               or (action is not None and not action.server_is_ready())):
             if time.monotonic() > deadline:
                 raise RuntimeError('discovery timed out')
             time.sleep(0.01)
@@ -379,9 +383,57 @@ def ros_latency(name, n_nodes, n_goals, n_requests):
             lat.append(dt)
             empty += poses == 0
         rows.append(latency_row(name, rm, 'get_plan', lat, empty))
+        if action is not None:
+            rows.append(action_latency(name, rm, action, pose(start), [pose(xy) for xy in
+                                                                       requests]))
     finally:
         executors.shutdown()
     return rows
+
+
+def compute_path_client(node):
+    """An ActionClient for compute_path_to_pose on ``node``; None without nav2_msgs."""
+    try:
+        from nav2_msgs.action import ComputePathToPose
+    except ImportError as exc:
+        print(f'compute_path_to_pose not timed: nav2_msgs cannot be imported ({exc})',
+              file=sys.stderr)
+        return None
+    from rclpy.action import ActionClient
+    return ActionClient(node, ComputePathToPose, 'compute_path_to_pose')
+
+
+def action_latency(name, rm, action, start, goals):
+    """One row: compute_path_to_pose from ``start`` to each goal, send -> result [s]."""
+    from nav2_msgs.action import ComputePathToPose
+
+    def call(goal):
+        done, answer = threading.Event(), []
+
+        def on_result(future):
+            answer.append(future.result().result)
+            done.set()
+
+        def on_accepted(future):
+            handle = future.result()
+            if handle.accepted:
+                handle.get_result_async().add_done_callback(on_result)
+            else:
+                done.set()
+        t0 = time.perf_counter()
+        action.send_goal_async(ComputePathToPose.Goal(
+            goal=goal, start=start, use_start=True)).add_done_callback(on_accepted)
+        ok = done.wait(10.0) and answer
+        dt = time.perf_counter() - t0
+        return (dt, len(answer[0].path.poses)) if ok else (math.nan, 0)
+    call(goals[-1])  # warm-up
+    lat, empty = [], 0
+    for goal in tqdm(goals, desc=f'compute_path_to_pose {name}', file=sys.stderr,
+                     leave=False):
+        dt, poses = call(goal)
+        lat.append(dt)
+        empty += poses == 0
+    return latency_row(name, rm, 'compute_path_to_pose', lat, empty)
 
 
 # ---------------------------------------------------------------------- 3. PSO
@@ -504,11 +556,12 @@ def print_tables(res):
         print()
     if 'ros' in res:
         print('Latency through ROS (planner_node defaults: dijkstra, shortcut): goal_pose '
-              '-> latched plan, and the get_plan service round trip')
-        print(f"{'map':<10}{'interface':<11}{'roadmap':>8}{'answered':>10}{'p50 ms':>9}"
+              '-> latched plan, the get_plan service round trip, and the '
+              'compute_path_to_pose action (send goal -> result)')
+        print(f"{'map':<10}{'interface':<21}{'roadmap':>8}{'answered':>10}{'p50 ms':>9}"
               f"{'p99 ms':>9}{'max ms':>9}{'empty':>7}")
         for r in res['ros']:
-            print(f"{r['map']:<10}{r.get('interface', 'goal_pose'):<11}{r['roadmap_nodes']:>8}"
+            print(f"{r['map']:<10}{r.get('interface', 'goal_pose'):<21}{r['roadmap_nodes']:>8}"
                   f"{r['answered']:>6}/{r['goals']:<3}"
                   f"{r['p50_ms']:>9.1f}{r['p99_ms']:>9.1f}{r['max_ms']:>9.1f}"
                   f"{r['empty_plans']:>7}")
