@@ -147,3 +147,75 @@ def test_vector_envs(vector):
         assert envs.observation_space.shape == (2, 29)
     finally:
         envs.close()
+
+
+def test_walker_scene_is_reproducible_per_seed():
+    actions = np.random.default_rng(1).uniform(-1, 1, (40, 2))
+    env = LocalNavEnv(difficulty='walkers')
+    first = rollout(env, 7, actions)
+    walkers = env.reset(seed=7)[1]['walkers']
+    again = rollout(env, 7, actions)
+    assert 1 <= len(walkers) <= 3
+    assert all(np.array_equal(a, b) for a, b in zip(first, again))
+    assert env.reset(seed=7)[1]['walkers'] == walkers
+    assert env.reset(seed=8)[1]['walkers'] != walkers
+
+
+def test_walkers_cross_the_route():
+    from mdp_planner.core.polyline import distance_to_polyline, point_segment_distance
+    from mdp_planner.sim.walkers import WALKER_RADIUS
+    from mdp_planner.tools.train import make_env
+    env = make_env('walkers')
+    nav = env.nav
+    counts, near_route, moving = [], [], 0
+    for seed in range(20):
+        _, info = env.reset(seed=seed)
+        start, route = info['route'][0], info['route']
+        counts.append(len(info['walkers']))
+        clearance = nav.grid.clearance()
+        for x0, y0, x1, y1, speed in info['walkers']:
+            a, b = np.array([x0, y0]), np.array([x1, y1])
+            # The beat crosses the straight way from start to target (or stands on it) ...
+            way = np.array([start, nav.target])
+            assert point_segment_distance(np.linspace(start, nav.target, 200), a, b).min() < 0.05
+            assert distance_to_polyline(a, way) > 0.5 or distance_to_polyline(b, way) > 0.5 \
+                or np.array_equal(a, b)
+            moving += not np.array_equal(a, b)
+            # ... keeps off the walls, and stands in the planned route's way.
+            beat = np.linspace(a, b, 50)
+            cells = nav.grid.world_to_cell(beat)
+            assert clearance[cells[:, 1], cells[:, 0]].min() >= WALKER_RADIUS
+            near_route.append(min(distance_to_polyline(p, route) for p in beat)
+                              < WALKER_RADIUS + nav.robot.radius)
+    assert set(counts) == {1, 2, 3}
+    assert np.mean(near_route) >= 0.9 and moving >= 0.5 * sum(counts)
+
+
+def test_walkers_move_and_only_walker_scenes_have_them():
+    env = LocalNavEnv(difficulty='walkers')
+    env.reset(seed=3)
+    before = env.world.walker_poses.copy()
+    walked = env.world.walker_travelled
+    for _ in range(20):
+        env.step(np.array([-1.0, 0.0]))  # stand still: nobody waits for the robot
+    moved = np.hypot(*(env.world.walker_poses[:, :2] - before[:, :2]).T)
+    specs = env.world.walkers
+    standing = np.all(specs[:, :2] == specs[:, 2:4], axis=1)
+    assert np.all(env.world.walker_travelled[~standing] != walked[~standing])
+    assert np.all(moved[standing] == 0.0) and moved.max() > 0.1
+    env = LocalNavEnv(difficulty='mixed', mix={'walkers': 1.0, 'empty': 1.0})
+    kinds = {}
+    for seed in range(30):
+        info = env.reset(seed=seed)[1]
+        kinds.setdefault(info['kind'], []).append(len(env.world.walkers))
+    assert set(kinds) == {'walkers', 'empty'}
+    assert min(kinds['walkers']) >= 1 and max(kinds['empty']) == 0
+    with pytest.raises(ValueError):
+        LocalNavEnv(difficulty='mixed', mix={'crowd': 1.0})
+
+
+def test_walker_env_passes_check_env():
+    from gymnasium.utils.env_checker import check_env
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore')
+        check_env(LocalNavEnv(difficulty='walkers'))

@@ -19,7 +19,8 @@ from scipy import ndimage
 from mdp_planner.core.observation import (DEFAULT, ObservationConfig, action_to_command,
                                           build_observation, observation_bounds)
 from mdp_planner.core.occupancy import OccupancyGrid
-from mdp_planner.sim.obstacles import KINDS, make_layout
+from mdp_planner.sim.obstacles import KINDS, WALKER_MIN_WAY, make_layout, place_walkers
+from mdp_planner.sim.walkers import WALKER_RADIUS
 from mdp_planner.sim.world import LidarConfig, RobotConfig, World
 
 DIFFICULTIES = KINDS + ('mixed', 'curriculum')
@@ -57,11 +58,16 @@ class LocalNavEnv(gym.Env):
     truncated after ``max_steps`` steps. ``info`` always carries ``is_success``,
     ``collision``, ``distance`` [m] and ``kind`` (the layout).
 
-    Scenes: ``difficulty`` one of ``empty``, ``cluttered``, ``corridors``, ``doors``
-    (:mod:`mdp_planner.sim.obstacles`), ``mixed`` (uniform over those four) or
-    ``curriculum`` (``curriculum_level`` in [0, 1], settable at run time, e.g.
-    ``vec_env.set_attr('curriculum_level', 0.5)``, shifts the mix from empty to doors and
-    raises clutter density and target distance); or a given ``grid`` (e.g. a real map).
+    Scenes: ``difficulty`` one of ``empty``, ``cluttered``, ``corridors``, ``doors``,
+    ``walkers`` (:mod:`mdp_planner.sim.obstacles`; ``walkers`` puts 1 to ``max_walkers``
+    people across the way from start to target, :func:`place_walkers`, at least
+    ``WALKER_MIN_WAY`` apart), ``mixed``
+    (over those five: uniform, or by the weights of ``mix``, e.g. ``{'walkers': 2,
+    'doors': 1}``) or ``curriculum`` (``curriculum_level`` in [0, 1], settable
+    at run time, e.g. ``vec_env.set_attr('curriculum_level', 0.5)``, shifts the mix from
+    empty to doors and walkers and raises clutter density and target distance); or a
+    given ``grid`` (e.g. a real map). ``info["walkers"]`` lists the episode's walkers
+    (N, 5) ``[x0, y0, x1, y1, speed]`` [m, m/s].
     Start and target are drawn in free space with ``spawn_clearance``, in one connected
     component of the space the robot fits through, ``target_distance`` apart.
     """
@@ -77,7 +83,8 @@ class LocalNavEnv(gym.Env):
                  reward: RewardConfig = RewardConfig(), physics_dt: float = 0.02,
                  max_target_distance: float = DEFAULT.max_target_distance,
                  curriculum_level: float = 0.0, allow_unknown: bool = False,
-                 engine: str = 'planar', render_mode: Optional[str] = None):
+                 engine: str = 'planar', render_mode: Optional[str] = None,
+                 max_walkers: int = 3, mix: Optional[dict] = None):
         if grid is None and difficulty not in DIFFICULTIES:
             raise ValueError(f'difficulty must be one of {DIFFICULTIES}, got {difficulty!r}')
         if render_mode is not None and render_mode not in self.metadata['render_modes']:
@@ -97,6 +104,12 @@ class LocalNavEnv(gym.Env):
         self.curriculum_level = float(curriculum_level)
         self.allow_unknown = allow_unknown
         self.render_mode = render_mode
+        self.max_walkers = int(max_walkers)
+        weights = np.array([float((mix or {}).get(k, 0.0 if mix else 1.0)) for k in KINDS])
+        if mix and (set(mix) - set(KINDS) or weights.min() < 0.0 or weights.sum() <= 0.0):
+            raise ValueError(f'mix must weigh some of {KINDS} (>= 0), got {mix!r}')
+        self._mix = weights / weights.sum()
+        self._walkers = (np.zeros((0, 5)), np.zeros(0))
         self.world = World(None, robot, lidar, physics_dt=physics_dt,
                            allow_unknown=allow_unknown, engine=engine)
         self.obs_config = ObservationConfig(
@@ -132,12 +145,13 @@ class LocalNavEnv(gym.Env):
         if self.difficulty in KINDS:
             return self.difficulty
         if self.difficulty == 'mixed':
-            return KINDS[int(self.np_random.integers(len(KINDS)))]
-        # Curriculum: level 0 is all empty; by level 1 the mix is mostly doors and corridors.
+            return KINDS[int(self.np_random.choice(len(KINDS), p=self._mix))]
+        # Curriculum: level 0 is all empty; by level 1 the mix is mostly doors, corridors
+        # and walkers.
         level = float(np.clip(self.curriculum_level, 0.0, 1.0))
-        weights = np.array([1.0 - level, 0.5 + level, level, 1.5 * level])
+        weights = np.array([1.0 - level, 0.5 + level, level, 1.5 * level, level])
         if level == 0.0:
-            weights = np.array([1.0, 0.0, 0.0, 0.0])
+            weights = np.array([1.0, 0.0, 0.0, 0.0, 0.0])
         return KINDS[int(self.np_random.choice(len(KINDS), p=weights / weights.sum()))]
 
     def _sample(self, scene) -> bool:
@@ -149,6 +163,8 @@ class LocalNavEnv(gym.Env):
         lo, hi = self.target_distance
         if self.difficulty == 'curriculum' and self._fixed is None:
             hi = lo + (hi - lo) * max(0.25, float(np.clip(self.curriculum_level, 0.0, 1.0)))
+        if self.kind == 'walkers':  # room for people to cross between start and target
+            lo = max(lo, min(hi, WALKER_MIN_WAY))
         split = scene['split']
         for _ in range(20):
             i = int(rng.integers(len(points)))
@@ -181,7 +197,15 @@ class LocalNavEnv(gym.Env):
                     density = float(np.clip(self.curriculum_level, 0.0, 1.0))
                 layout = make_layout(self.kind, self.np_random, density)
                 scene = self._prepare(layout.grid, layout.split)
-            if self._sample(scene):
+            if not self._sample(scene):
+                continue
+            self._walkers = (np.zeros((0, 5)), np.zeros(0))
+            if self.kind != 'walkers':
+                break
+            count = int(self.np_random.integers(1, max(1, self.max_walkers) + 1))
+            self._walkers = place_walkers(scene['grid'], self._start, self.target,
+                                          self.np_random, count)
+            if len(self._walkers[0]):
                 break
         else:
             raise RuntimeError('could not place a start and a target in 100 scenes')
@@ -189,6 +213,7 @@ class LocalNavEnv(gym.Env):
             self.grid = scene['grid']
             self.world.set_map(self.grid)
         self.world.reset(self._start, seed=int(self.np_random.integers(2**31)))
+        self.world.set_walkers(*self._walkers)
         self._steps = 0
         obs = self._observe()
         self._distance = self._target_distance()
@@ -234,7 +259,8 @@ class LocalNavEnv(gym.Env):
 
     def _info(self, success: bool, collision: bool) -> dict:
         return {'is_success': bool(success), 'collision': bool(collision),
-                'distance': self._distance, 'kind': self.kind}
+                'distance': self._distance, 'kind': self.kind,
+                'walkers': self._walkers[0].tolist()}
 
     # ------------------------------------------------------------------ render
     def render(self):
@@ -262,6 +288,8 @@ class LocalNavEnv(gym.Env):
             a = self.lidar.angles[hit] + self.world.yaw
             paint(np.stack([self.world.x + r[hit] * np.cos(a),
                             self.world.y + r[hit] * np.sin(a)], 1), (30, 90, 230))
+        if len(self._walkers[0]):
+            paint(self.world.walker_poses[:, :2], (230, 150, 30), WALKER_RADIUS)
         paint(self.target[None], (30, 180, 60), self.goal_radius)
         paint(np.array([[self.world.x, self.world.y]]), (220, 40, 40), self.robot.radius)
         return img

@@ -2,19 +2,21 @@
 
 Every layout is a square arena with a wall around it, an :class:`OccupancyGrid` with
 origin (0, 0); rectangles snap to whole cells so the grid and the boxes built from it
-agree exactly.
+agree exactly. :func:`place_walkers` puts people across the way from a start to a target.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Optional, Tuple
 
 import numpy as np
 
 from mdp_planner.core.occupancy import OCCUPIED, OccupancyGrid
+from mdp_planner.sim.walkers import WALKER_RADIUS
 
-KINDS = ('empty', 'cluttered', 'corridors', 'doors')
+KINDS = ('empty', 'cluttered', 'corridors', 'doors', 'walkers')
 ARENA_SIZE = 8.0  # [m] side of the square arena
 RESOLUTION = 0.05  # [m/cell]
 WALL = 0.1  # [m] wall thickness
@@ -55,8 +57,10 @@ def make_layout(kind: str, rng: np.random.Generator, density: float = 1.0,
     boxes 0.2-0.8 m, 3-16 of them); ``corridors`` (parallel walls 0.8-1.4 m apart with
     gaps, so the way runs along and between corridors); ``doors`` (one or two walls
     across the arena, each with a doorway 0.6-0.9 m wide; ``split`` says where, so start
-    and target can be put on opposite sides). ``density`` in [0, 1] scales how many
-    obstacles a layout gets (curriculum).
+    and target can be put on opposite sides); ``walkers`` (a hall with a few boxes, up to
+    half the clutter of ``cluttered``: the people of :func:`place_walkers` are the
+    obstacles that matter). ``density`` in [0, 1] scales how many obstacles a layout gets
+    (curriculum).
     """
     if kind not in KINDS:
         raise ValueError(f'kind must be one of {KINDS}, got {kind!r}')
@@ -67,8 +71,9 @@ def make_layout(kind: str, rng: np.random.Generator, density: float = 1.0,
                            (0, 0, WALL, size), (size - WALL, 0, size, size)):
         _fill(data, x0, y0, x1, y1, resolution)
     split = None
-    if kind == 'cluttered':
-        count = int(round(3 + 13 * density * rng.uniform(0.6, 1.0)))
+    if kind in ('cluttered', 'walkers'):
+        scale = 1.0 if kind == 'cluttered' else 0.5 * rng.random()
+        count = int(round((3 + 13 * density * rng.uniform(0.6, 1.0)) * scale))
         for _ in range(count):
             sx, sy = rng.uniform(0.2, 0.8, 2)
             cx, cy = rng.uniform(0.5, size - 0.5, 2)
@@ -115,3 +120,65 @@ def _wall(data, axis: int, pos: float, lo: float, hi: float, resolution: float):
         _fill(data, pos - WALL / 2, lo, pos + WALL / 2, hi, resolution)
     else:
         _fill(data, lo, pos - WALL / 2, hi, pos + WALL / 2, resolution)
+
+
+WALKER_SPEED = (0.3, 1.2)  # [m/s] walking speeds drawn for scene walkers
+WALKER_HALF_LENGTH = (0.8, 2.0)  # [m] half the length of a walker's beat
+STANDING_SHARE = 0.25  # share of scene walkers who stand on the way (a blocker off the map)
+WALKER_KEEP_OFF = 0.6  # [m] walker beats keep this far from the start and the target
+WALKER_CLEARANCE = WALKER_RADIUS + 0.05  # [m] walkers keep this far from walls
+WALKER_APART = 0.6  # [m] walkers cross the way at least this far apart
+WALKER_MIN_WAY = 2.5  # [m] walker scenes draw start and target at least this far apart
+
+
+def place_walkers(grid: OccupancyGrid, start, target, rng: np.random.Generator,
+                  count: int, tries: int = 30):
+    """Up to ``count`` walkers whose beats cross the segment from ``start`` to ``target``.
+
+    Each walker paces a segment of half-length ``WALKER_HALF_LENGTH`` across the way
+    (perpendicular to it, +-30 deg) through a point 20-80 % of the way along, at a speed
+    in ``WALKER_SPEED``, starting at a random point of its beat; a share
+    ``STANDING_SHARE`` instead stands still on the way. Beats stay ``WALKER_CLEARANCE``
+    from walls and ``WALKER_KEEP_OFF`` from ``start`` and ``target`` (x, y [m], map
+    frame). Returns ``(specs (N, 5) [x0, y0, x1, y1, speed], travelled (N,) [m])`` for
+    ``World.set_walkers``; N < ``count`` when the scene has no room (N = 0 on a short way).
+    """
+    start = np.asarray(start, np.float64)[:2]
+    target = np.asarray(target, np.float64)[:2]
+    way = target - start
+    length = float(np.hypot(*way))
+    clearance = grid.clearance()
+    specs, travelled = [], []
+    if length < 2.0 * WALKER_KEEP_OFF:
+        return np.zeros((0, 5)), np.zeros(0)
+    heading = math.atan2(way[1], way[0])
+    crossings = []
+    for _ in range(tries):
+        if len(specs) >= count:
+            break
+        along = rng.uniform(0.2, 0.8)
+        if any(abs(along - c) * length < WALKER_APART for c in crossings):
+            continue
+        centre = start + way * along
+        if rng.random() < STANDING_SHARE:
+            a = b = centre
+            speed = WALKER_SPEED[0]
+        else:
+            angle = heading + math.pi / 2 + rng.uniform(-math.pi / 6, math.pi / 6)
+            direction = np.array([math.cos(angle), math.sin(angle)])
+            half = rng.uniform(*WALKER_HALF_LENGTH)
+            shift = rng.uniform(-0.5, 0.5) * half  # the crossing need not be mid-beat
+            a = centre + direction * (shift - half)
+            b = centre + direction * (shift + half)
+            speed = float(rng.uniform(*WALKER_SPEED))
+        beat = a + np.linspace(0.0, 1.0, 25)[:, None] * (b - a)
+        cells = grid.world_to_cell(beat)
+        if not grid.in_bounds(cells).all() or \
+                clearance[cells[:, 1], cells[:, 0]].min() < WALKER_CLEARANCE:
+            continue
+        if min(np.hypot(*(beat - p).T).min() for p in (start, target)) < WALKER_KEEP_OFF:
+            continue
+        crossings.append(along)
+        specs.append([a[0], a[1], b[0], b[1], speed])
+        travelled.append(float(rng.uniform(0.0, 2.0 * np.hypot(*(b - a)))))
+    return np.array(specs, np.float64).reshape(-1, 5), np.array(travelled, np.float64)
