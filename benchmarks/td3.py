@@ -18,8 +18,11 @@ Four parts (``--parts``, default all):
                 step that learn() runs against ``autograd_update`` (torch autograd), in
                 alternating windows on one agent (the two steps leave the same weights).
 ``nav``         the shipped controller (``mdp_planner/models/local_controller_td3.pt``)
-                against pure pursuit on 200 seeded ``LocalNavEnv`` episodes per difficulty,
-                seeds never used in training: success, collision, mean time to target.
+                against pure pursuit (without and with ``controller_node``'s safety stop,
+                which waits for walkers) on 200 seeded ``LocalNavEnv`` episodes per
+                difficulty (``walkers``: 1-3 people crossing the route), seeds never used
+                in training: success, collision, mean time to target. ``--engine bullet``
+                runs them on pybullet (``td3_nav_bullet.json``).
 
 ``--quick`` shrinks every part (a few minutes in all). Results go to
 ``benchmarks/results/td3.json`` (``td3_quick.json`` with ``--quick``).
@@ -290,30 +293,42 @@ def run_update(args) -> dict:
 
 # ---------------------------------------------------------------------- part 4
 NAV_SEED = 20_000_000  # benchmark episodes: seeds never used in training (train.py)
+NAV_DIFFICULTIES = ('empty', 'cluttered', 'corridors', 'doors', 'walkers')
+SAFETY_DISTANCE = 0.2  # [m] controller_node's default safety_distance
 
 
 def run_nav(args) -> dict:
     """Shipped TD3 controller vs pure pursuit on the same seeded route-following episodes."""
     from mdp_planner.tools.train import (DEFAULT_MODEL, EVAL_GOAL_RADIUS, PurePursuitPolicy,
                                          evaluate_navigation, make_env)
-    n = 20 if args.quick else 200
+    n = args.episodes or (20 if args.quick else 200)
     model = TD3.load(str(args.model or DEFAULT_MODEL))
     lookahead = model.metadata.get('obs', {}).get('lookahead', 0.6)
     seeds = range(NAV_SEED, NAV_SEED + n)
-    out = {'episodes': n, 'seeds': [NAV_SEED, NAV_SEED + n - 1],
+    out = {'episodes': n, 'seeds': [NAV_SEED, NAV_SEED + n - 1], 'engine': args.engine,
            'goal_radius': EVAL_GOAL_RADIUS, 'model': str(args.model or DEFAULT_MODEL),
            'model_steps': model.metadata.get('steps'), 'results': {}}
-    for difficulty in ('empty', 'cluttered', 'corridors', 'doors'):
-        env = make_env(difficulty, goal_radius=EVAL_GOAL_RADIUS)
+    difficulties = [d.strip() for d in args.difficulties.split(',') if d.strip()]
+    for difficulty in difficulties:
+        env = make_env(difficulty, goal_radius=EVAL_GOAL_RADIUS, engine=args.engine)
         row = {}
         row['td3'] = evaluate_navigation(model, env, seeds, progress=True)
-        for la in (lookahead, 0.3):
-            pp = PurePursuitPolicy(env, la)
-            row[f'pure_pursuit_{la:g}'] = evaluate_navigation(pp, env, seeds, progress=True)
+        for name, pp in ((f'pure_pursuit_{lookahead:g}', PurePursuitPolicy(env, lookahead)),
+                         (f'pure_pursuit_{lookahead:g}_stop',
+                          PurePursuitPolicy(env, lookahead, safety_distance=SAFETY_DISTANCE))):
+            if not args.td3_only:
+                row[name] = evaluate_navigation(pp, env, seeds, progress=True)
         out['results'][difficulty] = row
-    (RESULTS / ('td3_nav' + ('_quick' if args.quick else '') + '.json')).write_text(
+        env.close()
+    (RESULTS / (nav_name(args) + '.json')).write_text(
         json.dumps(out, indent=2) + '\n')
     return out
+
+
+def nav_name(args) -> str:
+    """``td3_nav[_bullet][_TAG][_quick]``: the nav part's result name for these arguments."""
+    return '_'.join(['td3_nav'] + [s for s in ('' if args.engine == 'planar' else args.engine,
+                                               args.tag, 'quick' if args.quick else '') if s])
 
 
 # ---------------------------------------------------------------------- report
@@ -349,14 +364,14 @@ def table(results: dict) -> str:
                   f"{r['ratio_cpu']:7.2f}x", '']
     if 'nav' in results:
         r = results['nav']
-        lines += [f"Route following on LocalNavEnv, {r['episodes']} seeded episodes per "
-                  f"difficulty (seeds {r['seeds'][0]}..{r['seeds'][1]}), goal radius "
-                  f"{r['goal_radius']} m",
-                  f"  {'difficulty':11s}{'controller':20s}{'success':>9s}{'collision':>10s}"
+        lines += [f"Route following on LocalNavEnv ({r['engine']}), {r['episodes']} seeded "
+                  f"episodes per difficulty (seeds {r['seeds'][0]}..{r['seeds'][1]}), goal "
+                  f"radius {r['goal_radius']} m",
+                  f"  {'difficulty':11s}{'controller':25s}{'success':>9s}{'collision':>10s}"
                   f"{'time [s]':>10s}"]
         for difficulty, row in r['results'].items():
             for name, m in row.items():
-                lines.append(f"  {difficulty:11s}{name:20s}{100 * m['success_rate']:8.1f}%"
+                lines.append(f"  {difficulty:11s}{name:25s}{100 * m['success_rate']:8.1f}%"
                              f"{100 * m['collision_rate']:9.1f}%"
                              f"{m['mean_time_to_target_s']:10.1f}")
         lines.append('  targets: td3 success >= 95 % and collisions <= 2 % on cluttered and '
@@ -377,6 +392,16 @@ def main(argv=None):
     p.add_argument('--fresh', action='store_true', help='ignore an existing checkpoint')
     p.add_argument('--model', default='', help='controller model for the nav part '
                    '(default: the shipped one)')
+    p.add_argument('--engine', default='planar', choices=('planar', 'bullet'),
+                   help='geometry engine of the nav part')
+    p.add_argument('--episodes', type=int, default=0,
+                   help='nav episodes per difficulty (default 200, 20 with --quick)')
+    p.add_argument('--difficulties', default=','.join(NAV_DIFFICULTIES),
+                   help='comma-separated nav difficulties')
+    p.add_argument('--td3-only', action='store_true',
+                   help='nav: the model alone (pure pursuit ran on these seeds already)')
+    p.add_argument('--tag', default='', help='nav results go to td3_nav[_ENGINE]_TAG.json '
+                   '(td3.json keeps them under that name too)')
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     warnings.filterwarnings('ignore', category=UserWarning)
@@ -394,7 +419,9 @@ def main(argv=None):
     # Merge into the results of earlier runs, so that one part can be re-run alone.
     path = RESULTS / ('td3_quick.json' if args.quick else 'td3.json')
     merged = json.loads(path.read_text()) if path.exists() else {}
-    merged.update(results)
+    merged.update({k: v for k, v in results.items() if k != 'nav'})
+    if 'nav' in results:  # under its own name: a bullet or tagged run keeps the others
+        merged[nav_name(args)[len('td3_'):].replace('_quick', '')] = results['nav']
     path.write_text(json.dumps(merged, indent=2) + '\n')
     print(table(results))
 

@@ -56,6 +56,26 @@ EVAL_SEED = 10_000_000  # train-time evaluation seeds start here (benchmarks use
 
 #: Curriculum: (fraction of the steps, difficulty of LocalNavEnv).
 CURRICULUM = ((0.1, 'empty'), (0.3, 'cluttered'), (0.6, 'mixed'))
+#: Difficulties of the train-time evaluation (and of the best-model choice).
+EVAL_DIFFICULTIES = ('empty', 'cluttered', 'corridors', 'doors', 'walkers')
+
+
+def parse_curriculum(text: str):
+    """``'empty:0.1,cluttered:0.3,mixed:0.6'`` -> ((0.1, 'empty'), ...); fractions sum to 1."""
+    stages = []
+    for item in text.split(','):
+        name, _, fraction = item.strip().partition(':')
+        stages.append((float(fraction or 1.0), name))
+    if abs(sum(f for f, _ in stages) - 1.0) > 1e-6 or min(f for f, _ in stages) <= 0.0:
+        raise ValueError(f'curriculum fractions must be > 0 and sum to 1, got {text!r}')
+    return tuple(stages)
+
+
+def parse_mix(text: str) -> Optional[dict]:
+    """``'walkers:2,doors:1'`` -> {'walkers': 2.0, 'doors': 1.0}; '' -> None (uniform)."""
+    if not text:
+        return None
+    return {k.strip(): float(v) for k, _, v in (i.partition(':') for i in text.split(','))}
 
 
 # ---------------------------------------------------------------------- routes
@@ -182,12 +202,24 @@ def make_env(difficulty: str, goal_radius: float = TRAIN_GOAL_RADIUS,
 
 
 # ---------------------------------------------------------------------- controllers
-class PurePursuitPolicy:
-    """Pure pursuit on the episode's route, with the same ``predict`` as a TD3 model."""
+SAFETY_CONE = math.radians(35.0)  # [rad] controller_node's travel cone for its safety stop
 
-    def __init__(self, env: RouteFollowEnv, lookahead: float = 0.5, goal_tolerance=0.0):
+
+class PurePursuitPolicy:
+    """Pure pursuit on the episode's route, with the same ``predict`` as a TD3 model.
+
+    With ``safety_distance`` > 0 [m] it stops forward motion (and keeps turning) while a
+    lidar reading within 35 deg of the heading is closer, as ``controller_node``'s safety
+    stop does: it waits for a walker to pass instead of driving into it.
+    """
+
+    def __init__(self, env: RouteFollowEnv, lookahead: float = 0.5, goal_tolerance=0.0,
+                 safety_distance: float = 0.0):
         nav = env.nav
         self.env = env
+        self.safety_distance = float(safety_distance)
+        self._cone = np.abs(np.arctan2(np.sin(nav.lidar.angles),
+                                       np.cos(nav.lidar.angles))) <= SAFETY_CONE
         self.pp = PurePursuit(lookahead, nav.robot.max_linear, nav.robot.max_angular,
                               goal_tolerance)
         self._tracker = None
@@ -199,6 +231,10 @@ class PurePursuitPolicy:
             self._tracker = self.env.tracker
             self.pp.set_path(self._tracker.points)
         v, omega = self.pp.command(self.env._pose())
+        ranges = nav._ranges
+        if self.safety_distance > 0.0 and ranges is not None and \
+                np.any(ranges[self._cone] < self.safety_distance):
+            v = 0.0
         return command_to_action(v, omega, nav.robot.max_linear, nav.robot.max_angular,
                                  nav.allow_reverse), None
 
@@ -248,6 +284,7 @@ class TrainLog:
         self.t0 = time.monotonic()
         self.stage = ''
         self.rows = []
+        self.freeze_actor_until = -1  # step at which a fine-tuned actor starts learning
         with open(self.csv, 'w', newline='') as f:
             csv.writer(f).writerow(self.FIELDS)
 
@@ -259,6 +296,9 @@ class TrainLog:
         return out
 
     def __call__(self, model):
+        if model.num_timesteps == self.freeze_actor_until:
+            for group in model.actor_optimizer.param_groups:
+                group['lr'] = self.args.actor_lr or self.args.lr
         if model.num_timesteps % self.args.eval_every:
             return True
         ev = self.evaluate(model)
@@ -327,23 +367,34 @@ def train(args) -> dict:
     torch.set_num_threads(args.threads)
     log_dir = Path(args.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
-    eval_envs = {d: make_env(d, goal_radius=EVAL_GOAL_RADIUS)
-                 for d in ('empty', 'cluttered', 'corridors', 'doors')}
+    eval_envs = {d: make_env(d, goal_radius=EVAL_GOAL_RADIUS) for d in EVAL_DIFFICULTIES}
     logger = TrainLog(args, eval_envs)
     ckpt = log_dir / 'checkpoint.pt'
-    env = make_env(CURRICULUM[0][1])
+    curriculum = parse_curriculum(args.curriculum)
+    mix = parse_mix(args.mix)
+    env = make_env(curriculum[0][1], mix=mix)
     model = TD3(env, learning_rate=args.lr, buffer_size=args.buffer, learning_starts=args.starts,
                 batch_size=args.batch, tau=0.005, gamma=args.gamma, policy_delay=2,
                 target_policy_noise=0.2, target_noise_clip=0.5, action_noise=args.noise,
                 net_arch=[args.width] * args.depth, seed=args.seed)
+    if args.init:
+        # Fine-tuning: start from a trained actor. Its critics are new, so the actor stays
+        # frozen (learning rate 0) for --actor-warmup updates while they learn its values;
+        # a random critic's gradient would otherwise undo the policy first.
+        init = TD3.load(args.init)
+        model.actor.load_state_dict(init.actor.state_dict())
+        model.actor_target.load_state_dict(init.actor.state_dict())
+        logger.freeze_actor_until = args.starts + args.actor_warmup
+        for group in model.actor_optimizer.param_groups:
+            group['lr'] = 0.0
     done = 0
-    for k, (fraction, difficulty) in enumerate(CURRICULUM):
+    for k, (fraction, difficulty) in enumerate(curriculum):
         done += fraction
         logger.stage = difficulty
         if k:
-            model.set_env(make_env(difficulty))
+            model.set_env(make_env(difficulty, mix=mix))
             model._pending_reset_seed = args.seed + k
-        tqdm_write(f'stage {k + 1}/{len(CURRICULUM)}: {difficulty} '
+        tqdm_write(f'stage {k + 1}/{len(curriculum)}: {difficulty} '
                    f'until step {int(round(done * args.steps))}')
         model.learn(int(round(done * args.steps)), callback=logger, progress_bar=True,
                     reset_num_timesteps=False, checkpoint_path=str(ckpt),
@@ -380,6 +431,16 @@ def main(argv=None):
     p.add_argument('--buffer', type=int, default=300_000)
     p.add_argument('--starts', type=int, default=5_000)
     p.add_argument('--noise', type=float, default=0.1, help='exploration noise sigma')
+    p.add_argument('--curriculum', default=','.join(f'{d}:{f:g}' for f, d in CURRICULUM),
+                   help='stages DIFFICULTY:FRACTION of the steps, in order')
+    p.add_argument('--mix', default='', help="weights of the kinds in 'mixed', e.g. "
+                   "walkers:2,doors:1 (default uniform)")
+    p.add_argument('--init', default='', help='fine-tune: start from this model\'s actor')
+    p.add_argument('--actor-warmup', type=int, default=5_000,
+                   help='with --init: critic-only updates after --starts')
+    p.add_argument('--actor-lr', type=float, default=0.0,
+                   help='with --init: the actor\'s learning rate after the warm-up '
+                   '(default --lr); small, so that the trained policy is refined, not undone')
     args = p.parse_args(argv)
     summary = train(args)
     print(json.dumps(summary, indent=2, default=float))
