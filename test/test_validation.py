@@ -320,3 +320,18 @@ def test_generated_roadmaps(msg):
         nodes, edges = markers_to_graph(msg)  # a valid roadmap always converts
         assert np.isfinite(nodes).all() and len(np.unique(nodes, axis=0)) == len(nodes)
         assert edges.size == 0 or edges.max() < len(nodes)
+
+
+def test_negative_stamps_and_node_names_are_rejected():
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+
+    from mdp_planner.nodes.validation import check_node_name, check_pose_with_covariance_stamped
+    msg = PoseWithCovarianceStamped()
+    msg.header.frame_id = 'map'
+    msg.pose.pose.orientation.w = 1.0
+    assert check_pose_with_covariance_stamped(msg, 'map') is None
+    msg.header.stamp.sec = -1    # fuzz finding: crashed navigator_node building a Time
+    assert 'negative stamp' in check_pose_with_covariance_stamped(msg, 'map')
+    assert check_node_name('planner_node') is None
+    for bad in ('', 'map\x7f', 'a b', '1planner', 'x' * 300, 'plänner'):
+        assert check_node_name(bad), bad

@@ -41,8 +41,8 @@ from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
 from mdp_planner.nodes.spin import spin_node
-from mdp_planner.nodes.validation import (DropLog, check_frame, check_path, check_pose_stamped,
-                                          check_twist)
+from mdp_planner.nodes.validation import (DropLog, check_frame, check_node_name, check_path,
+                                          check_pose_stamped, check_twist)
 
 try:
     from nav2_msgs.action import NavigateToPose
@@ -87,7 +87,7 @@ PARAMS = [
           'clock: cancel works while sim time stands still]', low=0.5, high=100.0),
     Param('planner_node_name', 'planner_node', 'Name of the planner node whose /rosout '
           'errors give the reason of a rejected goal (same namespace as this node)',
-          check=lambda v: None if v.strip() else 'must not be empty'),
+          check=check_node_name),
     *localization.PARAMS,
 ]
 

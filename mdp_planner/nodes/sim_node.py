@@ -43,6 +43,7 @@ from mdp_planner.nodes.localization import compose, inverse
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
 from mdp_planner.nodes.spin import spin_node
+from mdp_planner.nodes.validation import check_frame
 from mdp_planner.sim.walkers import MAX_WALKER_SPEED, check_walkers
 from mdp_planner.sim.world import TWO_PI, LidarConfig, RobotConfig, World
 
@@ -77,10 +78,6 @@ def _check_pose(value):
 
 def _stamp(ns: int):
     return Time(nanoseconds=ns).to_msg()
-
-
-def _frame(value):
-    return None if value.strip() else 'must not be empty'
 
 
 class DriftingOdometry:
@@ -138,12 +135,12 @@ class SimNode(Node):
                   '"map" topic', check=self._check_map),
             Param('allow_unknown', False, 'Unknown cells are free space (default: walls)'),
             Param('frame_id', 'map', 'The map frame: start_pose, blockers, walkers, '
-                  'amcl_pose and the parent of map -> odom', check=_frame),
-            Param('odom_frame_id', 'odom', 'Frame of the odometry (REP 105)', check=_frame),
+                  'amcl_pose and the parent of map -> odom', check=check_frame),
+            Param('odom_frame_id', 'odom', 'Frame of the odometry (REP 105)', check=check_frame),
             Param('base_frame_id', 'base_link', 'The robot frame: child of odom',
-                  check=_frame),
+                  check=check_frame),
             Param('scan_frame_id', 'base_scan', 'Frame of the scans (at the base centre: '
-                  'base_link -> base_scan on /tf_static is the identity)', check=_frame),
+                  'base_link -> base_scan on /tf_static is the identity)', check=check_frame),
             Param('odom_drift_linear', 0.0, 'Odometry scale error in translation (fraction '
                   'of the distance driven; sign from seed)', low=0.0, high=0.5),
             Param('odom_drift_angular', 0.0, 'Odometry scale error in rotation (rad per rad '

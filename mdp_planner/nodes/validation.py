@@ -61,7 +61,20 @@ def check_frame(frame_id, expected: Optional[str] = None) -> Optional[str]:
 
 
 def _check_header(msg, frame_id):
+    if msg.header.stamp.sec < 0:   # int32 on the wire; no clock gives a time before 1970
+        return f'negative stamp: {msg.header.stamp.sec} s'
     return check_frame(msg.header.frame_id, frame_id)
+
+
+def check_node_name(name) -> Optional[str]:
+    """Why ``name`` is not a valid ROS node name (letters, digits, '_'; not a digit first)."""
+    if not isinstance(name, str) or not name:
+        return 'empty node name'
+    if len(name) > MAX_FRAME_ID:
+        return f'node name too long: {len(name)} characters (limit {MAX_FRAME_ID})'
+    if not (name.replace('_', 'a').isalnum() and name.isascii()) or name[0].isdigit():
+        return f'not a ROS node name: {name[:40]!r}'
+    return None
 
 
 def _point_error(p, what='position') -> Optional[str]:
