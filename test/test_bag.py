@@ -140,12 +140,16 @@ def test_render_on_the_bag_matches_render_on_the_record(drive):
     assert b['driven length [m]'] == pytest.approx(a['driven length [m]'], rel=0.03), (a, b)
     assert b['success'] and b['collisions'] == a['collisions'], (a, b)
     assert b['route changes'] == a['route changes'], (a, b)
-    # Both trajectories are map-frame (odom starts at zero and drifts): from the start pose
-    # to within the goal tolerance of the goal, and ending at the same place.
-    for record in (from_json, from_bag):
-        assert np.allclose(record.trajectory[0][1:3], DEFAULT_START_POSE[:2], atol=0.02)
-        assert np.hypot(*np.subtract(record.trajectory[-1][1:3], record.goal[:2])) <= 0.3
-    assert np.allclose(from_bag.trajectory[-1][1:3], from_json.trajectory[-1][1:3], atol=0.02)
+    # Both trajectories are map-frame (odom starts at zero and drifts): the record's from the
+    # start pose, the bag's along it from where the recorder began (it may start late), both
+    # ending at the same place within the goal tolerance of the goal.
+    driven = np.asarray(from_json.trajectory)[:, 1:3]
+    assert np.allclose(driven[0], DEFAULT_START_POSE[:2], atol=0.02), driven[0]
+    bagged = np.asarray(from_bag.trajectory)[:, 1:3]
+    gaps = np.linalg.norm(bagged[:, None, :] - driven[None, :, :], axis=2).min(axis=1)
+    assert gaps.max() < 0.05, (gaps.max(), bagged[gaps.argmax()])
+    assert np.allclose(bagged[-1], driven[-1], atol=0.02), (bagged[-1], driven[-1])
+    assert np.hypot(*(driven[-1] - from_json.goal[:2])) <= from_json.goal_tolerance
     render(from_bag, str(tmp / 'bag.png'), grid)
     assert (tmp / 'bag.png').stat().st_size > 10_000
 

@@ -4,7 +4,9 @@
 ``raw=True`` (the bytes stay as published, nothing is deserialised) and with a QoS that
 matches what the publishers offer (latched topics are subscribed transient-local, so a
 late tap still gets the map), and hands each message to its sinks: the bag recorder and
-the Foxglove live view. Times are sim time from ``clock`` [ns], read from the raw bytes.
+the Foxglove live view. Times are sim time from ``clock`` [ns], read from the raw bytes:
+the time a message was taken, as rosbag2 stamps it. ``clock`` is subscribed one deep, so a
+tap that lags keeps no stale clock (and records fewer clock messages than were sent).
 """
 
 from __future__ import annotations
@@ -28,6 +30,9 @@ DRAIN_MAX = 3.0    # [s] wall time the drain may take at most
 #: Node name of the stack's own tap (``stack --bag`` / ``--foxglove``); the monitor waits
 #: for it among the ``goal_pose`` subscribers so that the bag holds the goal.
 TAP_NAME = 'stack_tap'
+# The clock only stamps the other messages: its latest value, never a backlog (a clock
+# subscription that matched before odom's lagged 3 s behind it on a loaded machine).
+CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 
 
 def clock_ns(cdr: bytes) -> int:
@@ -36,7 +41,7 @@ def clock_ns(cdr: bytes) -> int:
     return sec * 1_000_000_000 + nanosec
 
 
-def subscription_qos(offered) -> QoSProfile:
+def subscription_qos(offered, depth: int = DEPTH) -> QoSProfile:
     """A QoS that matches every offered profile (rosbag2's rule).
 
     Reliable and transient-local only when every publisher offers them, so a best-effort
@@ -46,7 +51,7 @@ def subscription_qos(offered) -> QoSProfile:
                                      for q in offered)
     latched = bool(offered) and all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL
                                     for q in offered)
-    return QoSProfile(depth=DEPTH, history=HistoryPolicy.KEEP_LAST,
+    return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
                       reliability=(ReliabilityPolicy.RELIABLE if reliable
                                    else ReliabilityPolicy.BEST_EFFORT),
                       durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
@@ -97,7 +102,8 @@ class TopicTap(Node):
             for sink in self.sinks:
                 sink.add_topic(topic, types[0], offered)
             self._subs[topic] = self.create_subscription(
-                msg_class, topic, self._callback(topic), subscription_qos(offered), raw=True)
+                msg_class, topic, self._callback(topic),
+                subscription_qos(offered, 1 if types[0] == CLOCK_TYPE else DEPTH), raw=True)
 
     def _message_class(self, msgtype: str):
         package, _, name = msgtype.rpartition('/')
@@ -108,7 +114,7 @@ class TopicTap(Node):
             return None
 
     def _callback(self, topic):
-        is_clock = self.types[topic] == 'rosgraph_msgs/msg/Clock'
+        is_clock = self.types[topic] == CLOCK_TYPE
 
         def callback(data: bytes):
             self.received += 1
