@@ -335,3 +335,21 @@ def test_negative_stamps_and_node_names_are_rejected():
     assert check_node_name('planner_node') is None
     for bad in ('', 'map\x7f', 'a b', '1planner', 'x' * 300, 'plänner'):
         assert check_node_name(bad), bad
+
+
+def test_drop_log_table_stays_bounded():
+    from mdp_planner.nodes.validation import MAX_DROP_CAUSES, DropLog
+
+    class Logger:
+        lines = []
+
+        def warning(self, text):
+            self.lines.append(text)
+
+    log = DropLog(Logger(), period=60.0, clock=lambda: 0.0)
+    for i in range(5000):   # the numbers in a cause do not make it new
+        log.drop('scan', f'angle_increment {i * 0.1} does not step: detail')
+    assert len(Logger.lines) == 1
+    for i in range(5000):   # nor can new causes grow the table without bound
+        log.drop('scan', f'cause {chr(0x4e00 + i)}: detail')
+    assert len(log._seen) <= MAX_DROP_CAUSES + 1

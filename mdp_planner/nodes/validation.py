@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 import time
 from typing import Optional
 
@@ -345,6 +346,10 @@ def _xy(points) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- reporting
+MAX_DROP_CAUSES = 256  # (topic, cause) pairs a DropLog remembers
+NUMBER = re.compile(r'[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?|nan|inf')
+
+
 class DropLog:
     """Log dropped messages once per topic and cause every ``period`` [s wall].
 
@@ -362,7 +367,12 @@ class DropLog:
 
     def drop(self, topic: str, reason: str) -> bool:
         """Count one dropped message; returns True when this call logged a line."""
-        key = (topic, reason.split(':', 1)[0])
+        # The cause without its numbers, so fuzzed values cannot grow the table; and a
+        # bound on the table all the same (a flood of new causes shares one key).
+        cause = NUMBER.sub('#', reason.split(':', 1)[0])[:80]
+        key = (topic, cause)
+        if key not in self._seen and len(self._seen) >= MAX_DROP_CAUSES:
+            key = (topic, 'other')
         now = self._clock()
         entry = self._seen.get(key)
         if entry is not None and now - entry[0] < self._period:
