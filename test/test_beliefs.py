@@ -127,8 +127,10 @@ def test_scan_checks():
     scan['ranges'][::2] = np.inf                   # no return: legal
     scan['ranges'][1] = np.nan                     # one invalid beam: legal
     assert check_scan(**scan) is None
-    for bad, match in [(dict(ranges=np.full(360, np.nan)), 'no finite'),
-                       (dict(ranges=np.full(360, np.inf)), 'no finite'),
+    scan['ranges'][:] = np.inf                     # nothing in range at all (REP 117): open space
+    assert check_scan(**scan) is None
+    for bad, match in [(dict(ranges=np.full(360, np.nan)), 'no beam measured'),
+                       (dict(ranges=np.full(360, -np.inf)), 'no beam measured'),
                        (dict(ranges=np.full(100, 2.0)), '100 ranges'),
                        (dict(ranges=[]), '0 ranges'),
                        (dict(angle_increment=0.0), 'angle_increment'),

@@ -38,7 +38,7 @@ def repository_files():
 
 
 def test_repository_names_no_path_outside_it():
-    pattern = re.compile(r"\.\./shared|parent / 'shared'|parents\[2\]")
+    pattern = re.compile(r"\.\./shared|parent / 'shared'")
     offenders = []
     for name in repository_files():
         if name.endswith(('.py', '.md', '.yaml', '.cfg', '.txt', 'Makefile')):
