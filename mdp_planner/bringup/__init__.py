@@ -25,6 +25,7 @@ from pathlib import Path
 
 from mdp_planner import package_paths
 from mdp_planner.tools.record import RunRecord, format_table
+from mdp_planner.tools.topics import TAP_NAME
 
 #: node name -> (module, class); each module also has main() for its own process.
 NODES = {
@@ -230,7 +231,8 @@ def start_tap(args, record):
     if args.bag:
         cmd += ['--bag', args.bag, '--settings', json.dumps({
             'map': record.map, 'start': record.start, 'goal': record.goal,
-            'blocker_size': record.blocker_size, 'goal_tolerance': record.goal_tolerance})]
+            'blocker_size': record.blocker_size, 'goal_tolerance': record.goal_tolerance,
+            'walkers': [list(w) for w in args.walker]})]
     if args.foxglove:
         cmd += ['--foxglove-port', str(args.foxglove_port)]
         print(f'Foxglove live view on ws://localhost:{args.foxglove_port}', flush=True)
@@ -279,7 +281,7 @@ def run(args):
     monitor = None
     if not args.serve:
         monitor = StackMonitor(record, blockers=args.blocker, demo_blocker=args.demo_blocker,
-                               goal_subscribers=2 if args.bag else 1,
+                               recorder=TAP_NAME if args.bag else '',
                                parameter_overrides=[Parameter('use_sim_time', value=True)])
         nodes.append(monitor)
     tap = start_tap(args, record)

@@ -36,7 +36,6 @@ from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.validation import DropLog, check_frame
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
 from mdp_planner.tools.record import RunRecord
-from mdp_planner.tools.topics import TAP_NAME
 
 STOPPED_SPEED = 0.02  # [m/s, rad/s] below this the robot counts as at rest
 ETA_WINDOW = 5.0  # [s] sim time over which the progress line averages the speed
@@ -57,12 +56,12 @@ class StackMonitor(Node):
     """Drive one goal through the stack and keep the record."""
 
     def __init__(self, record: RunRecord, blockers=(), demo_blocker=False, recorder='',
-                 planner_name='planner_node', goal_subscribers=None, **kwargs):
+                 planner_name='planner_node', **kwargs):
         """Record into ``record``; send the goal once ``planner_name`` (and ``recorder``) hear it.
 
         ``recorder`` names a node that must subscribe ``goal_pose`` before the goal goes out
-        (the stack's tap, so that a bag holds the goal). ``goal_subscribers`` is the old way
-        of saying so, by a count: 2 or more means the stack's tap (:data:`TAP_NAME`).
+        (the stack's tap, :data:`~mdp_planner.tools.topics.TAP_NAME`, so that a bag holds
+        the goal).
         """
         super().__init__('stack_monitor', **kwargs)
         self.params = ParameterSet(self, [
@@ -82,8 +81,6 @@ class StackMonitor(Node):
         self.blockers = [list(b) for b in blockers]
         self.demo_blocker = demo_blocker
         # Named, not counted: other nodes (navigator_node) subscribe goal_pose too.
-        if not recorder and goal_subscribers is not None and goal_subscribers >= 2:
-            recorder = TAP_NAME
         self.goal_listeners = {planner_name} | ({recorder} if recorder else set())
         self.have_map = False
         self.pose = None
