@@ -14,7 +14,7 @@ logged by a worker guard), a hang (no answer within the deadline) or a wrong out
 
 Each node runs in a child process (a blocked executor cannot stop the others); the table
 lists cases per node and category; benchmarks/results/fuzz.json keeps it with every
-failure's message. test/test_fuzz.py runs the same campaigns, bounded, in ``make test``.
+failure's message. test/test_zz_fuzz.py runs the same campaigns, bounded, in ``make test``.
 """
 
 from __future__ import annotations
@@ -610,6 +610,9 @@ class Target:
         raise NotImplementedError
 
     def close(self):
+        # Logger levels are per name and process-wide: a later node of the same name (the
+        # next test's map_node) must log as usual again.
+        self.log.logger.set_level(LoggingSeverity.UNSET)
         for node in (self.node, self.io):
             self.executor.remove_node(node)
             node.destroy_node()

@@ -4,7 +4,9 @@ Every node runs in this process beside a driver that publishes malformed message
 topic the node subscribes, calls its services with bad requests and sets bad parameters,
 then checks that good input still gets good output (benchmarks/fuzz.py has the campaigns
 and oracles; its long run is the benchmark). Derandomized, so a CI failure reproduces;
-hypothesis prints the smallest failing batch.
+hypothesis prints the smallest failing batch. The file is named to run last: its
+in-process campaigns leave process-wide ROS state (logger settings of the node names) that
+broke later node tests in the same session (test_map_node's log checks); the cause is open.
 """
 
 import importlib.util
