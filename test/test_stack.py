@@ -86,8 +86,12 @@ def assert_valid_plan(points, grid, start, goal):
     assert inflated.segments_free(points[:-1], points[1:]).all()
 
 
-def drive(executor, tmp_path, map_path, start, goal, *extra, timeout=75.0):
-    """Run the stack once; return (record, plans seen by the watcher, exit code, output)."""
+def drive(executor, tmp_path, map_path, start, goal, *extra, timeout=150.0):
+    """Run the stack once; return (record, plans seen by the watcher, exit code, output).
+
+    ``timeout`` is wall time, generous on purpose: the warehouse drive (11 m, ~120 s of
+    sim time at 3x) took 57 s alone on a 2-core machine; speed is the benchmark's to judge.
+    """
     watcher = PlanWatcher(executor)
     record_path = tmp_path / 'run.json'
     cmd = STACK + ['--map', str(map_path), '--start', *map(str, start), '--goal',
