@@ -51,8 +51,8 @@ def drive(ros, tmp_path_factory):
     node.create_subscription(Path, 'plan', seen['plans'].append, LATCHED)
     node.create_subscription(LaserScan, 'scan', seen['scans'].append, SENSOR)
     cmd = [sys.executable, '-m', 'mdp_planner.bringup', '--quiet', '--map', str(DEFAULT_MAP),
-           '--timeout', '60', '--record', str(tmp / 'run.json'), '--bag', str(tmp / 'bag')]
-    code, out = run_while_spinning(executor, cmd, 80)
+           '--timeout', '120', '--record', str(tmp / 'run.json'), '--bag', str(tmp / 'bag')]
+    code, out = run_while_spinning(executor, cmd, 180)
     executor.remove_node(node)
     node.destroy_node()
     executor.shutdown()

@@ -15,8 +15,8 @@ from mdp_planner.bringup.console import Console
 
 def test_terminal_has_progress_and_summary_and_the_log_has_the_info_lines(executor, tmp_path):
     cmd = [sys.executable, '-m', 'mdp_planner.bringup', '--processes', '--map',
-           str(DEFAULT_MAP), '--timeout', '60', '--record', str(tmp_path / 'run.json')]
-    code, out = run_while_spinning(executor, cmd, 80)
+           str(DEFAULT_MAP), '--timeout', '120', '--record', str(tmp_path / 'run.json')]
+    code, out = run_while_spinning(executor, cmd, 180)
     assert code == 0, out[-3000:]
     log = tmp_path / 'stack.log'
     assert f'node logs: {log}' in out

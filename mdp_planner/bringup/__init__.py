@@ -257,6 +257,7 @@ def run(args):
     """Start the stack, drive to the goal; return (record, why it failed or '')."""
     import rclpy
     from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
 
     from mdp_planner.bringup.console import Console, LogSink, default_log_dir
     from mdp_planner.bringup.monitor import StackMonitor
@@ -271,9 +272,13 @@ def run(args):
     console = Console(show_progress=not args.quiet)
     console.line(f'node logs: {args.log_path}')
     # A namespace remap here applies to every node of this process, the monitor included.
+    # rclpy's own SIGINT handler would shut the context down under the spinning nodes
+    # (publish errors in every thread); Ctrl-C raises KeyboardInterrupt here instead, and
+    # the nodes stop before the context does.
     rclpy.init(args=['--ros-args', '--params-file', args.params_file]
                + (['-r', f'__ns:={args.namespace}'] if args.namespace else [])
-               + ([] if args.verbose else ['--disable-stdout-logs']))
+               + ([] if args.verbose else ['--disable-stdout-logs']),
+               signal_handler_options=SignalHandlerOptions.NO)
     # Verbose runs print every line through rcutils already; the sink then only files them.
     log_sink = LogSink(args.log_path, terminal_level=1000 if args.verbose else 30)
     procs = start_processes(args, overrides) if args.processes else {}

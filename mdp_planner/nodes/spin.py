@@ -49,31 +49,40 @@ class IsolatedExecutors:
     """
 
     def __init__(self, nodes):
+        self._stop = threading.Event()
         self._spinners = []
         for node in nodes:
             executor = SingleThreadedExecutor()
             executor.add_node(node)
+            # Wakes a waiting executor at shutdown without waiting out its timeout.
+            wake = node.create_guard_condition(lambda: None)
             thread = threading.Thread(target=self._spin, args=(executor,),
                                       name=f'spin-{node.get_name()}', daemon=True)
-            self._spinners.append((node, executor, thread))
+            self._spinners.append((node, executor, thread, wake))
 
-    @staticmethod
-    def _spin(executor):
+    def _spin(self, executor):
+        # Not executor.spin(): rclpy's Executor.shutdown destroys its guard condition
+        # without waiting for a callback in progress, and the spinning thread then dies
+        # on it (AttributeError in the handler). The threads stop first, then the
+        # executors shut down with nothing running.
         try:
-            executor.spin()
+            while not self._stop.is_set():
+                executor.spin_once(timeout_sec=1.0)
         except (ExternalShutdownException, ShutdownException):
             pass
 
     def start(self):
         """Start spinning every node."""
-        for _, _, thread in self._spinners:
+        for _, _, thread, _ in self._spinners:
             thread.start()
 
     def shutdown(self, timeout: float = 2.0):
-        """Stop the executors, join their threads [s each at most], destroy the nodes."""
-        for _, executor, _ in self._spinners:
-            executor.shutdown(timeout_sec=timeout)
-        for node, executor, thread in self._spinners:
+        """Stop the spinning threads (waiting [s each] at most), then the executors and nodes."""
+        self._stop.set()
+        for _, _, _, wake in self._spinners:
+            wake.trigger()
+        for node, executor, thread, _ in self._spinners:
             thread.join(timeout=timeout)
+            executor.shutdown(timeout_sec=0)
             executor.remove_node(node)
             node.destroy_node()

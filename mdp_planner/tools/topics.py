@@ -59,6 +59,12 @@ def subscription_qos(offered, depth: int = DEPTH) -> QoSProfile:
                       liveliness=LivelinessPolicy.AUTOMATIC)
 
 
+def hidden(topic: str) -> bool:
+    """A hidden topic (a name part starting ``_``: action feedback and status), which
+    ``ros2 bag record`` leaves out unless asked."""
+    return any(part.startswith('_') for part in topic.split('/'))
+
+
 def resolve(name: str, namespace: str = '/') -> str:
     """A topic name as the graph lists it (``scan`` -> ``/scan``)."""
     if name.startswith('/'):
@@ -82,6 +88,7 @@ class TopicTap(Node):
         self.received = 0  # messages handed to the sinks so far
         self.types = {}
         self._subs = {}
+        self._untapped = set()  # types without a Python class, warned about once
         self.discover()
         self.create_timer(DISCOVERY_PERIOD, self.discover)
 
@@ -90,7 +97,7 @@ class TopicTap(Node):
         for topic, types in self.get_topic_names_and_types():
             if topic in self._subs or topic in SKIPPED or len(types) != 1:
                 continue
-            if self.wanted and topic not in self.wanted:
+            if topic not in self.wanted and (self.wanted or hidden(topic)):
                 continue
             offered = [info.qos_profile for info in self.get_publishers_info_by_topic(topic)]
             if not offered:
@@ -110,7 +117,10 @@ class TopicTap(Node):
         try:
             return getattr(importlib.import_module(package.replace('/', '.')), name)
         except (AttributeError, ImportError, ValueError):
-            self.get_logger().warning(f'no Python message package for {msgtype}; not tapped')
+            if msgtype not in self._untapped:
+                self._untapped.add(msgtype)
+                self.get_logger().warning(f'no Python message package for {msgtype}; '
+                                          'not tapped')
             return None
 
     def _callback(self, topic):
