@@ -60,8 +60,10 @@ def subscription_qos(offered, depth: int = DEPTH) -> QoSProfile:
 
 
 def hidden(topic: str) -> bool:
-    """A hidden topic (a name part starting ``_``: action feedback and status), which
-    ``ros2 bag record`` leaves out unless asked."""
+    """Whether ``topic`` is hidden (a part starts ``_``), as action feedback and status are.
+
+    ``ros2 bag record`` leaves hidden topics out unless asked; so does the tap.
+    """
     return any(part.startswith('_') for part in topic.split('/'))
 
 
