@@ -60,7 +60,7 @@ def subscription_qos(offered, depth: int = DEPTH) -> QoSProfile:
 
 
 def hidden(topic: str) -> bool:
-    """Whether ``topic`` is hidden (a part starts ``_``), as action feedback and status are.
+    """Whether ``topic`` is a hidden one: a part starts ``_``, as in action feedback.
 
     ``ros2 bag record`` leaves hidden topics out unless asked; so does the tap.
     """
