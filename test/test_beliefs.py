@@ -178,6 +178,24 @@ def test_blocking_test_scales_to_a_big_roadmap():
     np.testing.assert_array_equal(hit_all, hit_near)
 
 
+def test_blocking_test_equals_the_plain_distance_count():
+    # The k-d tree prefilter only skips edges that cannot be close: the hit counts are
+    # those of the full (points x edges) distance matrix, edges long and short.
+    from mdp_planner.core.polyline import point_segment_distance
+    rng = np.random.default_rng(7)
+    for trial in range(20):
+        nodes = rng.uniform(0, 10, (300, 2))
+        edges = np.unique(np.sort(rng.integers(0, 300, (900, 2)), axis=1), axis=0)
+        edges = edges[edges[:, 0] != edges[:, 1]]
+        pts = np.vstack([rng.uniform(0, 10, (20, 2)), rng.normal(5, 0.3, (60, 2))])
+        d = rng.uniform(0.05, 0.5)
+        hits = (point_segment_distance(pts, nodes[edges[:, 0]], nodes[edges[:, 1]])
+                <= d).sum(axis=0)
+        hit, count = blocked_edges(pts, nodes, edges, d, 2)
+        np.testing.assert_array_equal(hit, np.flatnonzero(hits >= 2))
+        np.testing.assert_array_equal(count, hits[hits >= 2])
+
+
 def test_returns_on_mapped_walls_and_the_map_border_are_not_news():
     from mdp_planner.core.beliefs import MappedObstacles
     from mdp_planner.core.occupancy import OccupancyGrid

@@ -33,6 +33,7 @@ import math
 from typing import Optional
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from mdp_planner.core.polyline import point_segment_distance
 
@@ -278,6 +279,15 @@ def blocked_edges(points, nodes, edges, distance: float, min_hits: int = 3,
         candidates = np.flatnonzero(near <= radius + distance)
         if len(candidates) == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    # A point within ``distance`` of an edge is within ``distance`` + half the edge's length
+    # of its midpoint (triangle inequality): a k-d tree of the points keeps the exact test
+    # below to the edges near them (a handful, where the scan has news, of thousands).
+    half = 0.5 * np.linalg.norm(b[candidates] - a[candidates], axis=1)
+    mid = 0.5 * (a[candidates] + b[candidates])
+    near = cKDTree(points).query_ball_point(mid, half + distance, return_length=True)
+    candidates = candidates[near > 0]
+    if len(candidates) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     # Chunks of edges keep the (H, chunk) distance matrix near a few MB.
     chunk = max(1, 250_000 // len(points))
     hits = np.concatenate([
