@@ -100,6 +100,7 @@ class ControllerNode(Node):
         self._binner_key = None
         self._binner = None
         self._route_seen = False
+        self._no_goal = False      # the latest plan was empty: routes wait for a new one
         self._tracker: Optional[PathTracker] = None
         self._pursuit = self._make_pursuit()
         self._stopped = True  # the last published command was zero (or none yet)
@@ -208,10 +209,16 @@ class ControllerNode(Node):
 
     def route_callback(self, msg: Path):
         self._route_seen = True
+        if self._no_goal and msg.poses:
+            return  # decision_node's route for the goal the empty plan took away
         self._set_path(msg, 'route')
 
     def plan_callback(self, msg: Path):
-        if not self._route_seen:
+        # With decision_node up the robot follows its routes, but an empty plan (the goal
+        # was cleared, or none is reachable) stops it at once, not one route later.
+        if check_path(msg, self.params['frame_id']) is None:
+            self._no_goal = not msg.poses
+        if not self._route_seen or self._no_goal:
             self._set_path(msg, 'plan')
 
     def odom_callback(self, msg: Odometry):
