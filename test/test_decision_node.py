@@ -275,7 +275,7 @@ def test_garbage_scans_are_ignored_with_a_warning(world, capfd):
     assert err.count('dropped scan: no beam measured') == 1, err
     # Legal scans with a few inf / NaN beams and nothing near an edge change nothing either,
     # nor does a scan of +inf alone (REP 117: no return within range, open space).
-    ranges = np.full(N_BEAMS, 3.0)
+    ranges = np.full(N_BEAMS, 3.3)                   # 0.3 m beyond the farthest node
     ranges[::3], ranges[1::7] = np.inf, np.nan
     before = h.status[-1]['rejected_scans']
     h.publish_scan(ranges)

@@ -230,6 +230,10 @@ def test_map_pose_moves_a_fix_on_with_odometry_and_rejects_foreign_frames(ros, e
     # Odometry moves it on: 1 m further along odom's x is 1 m further along map's y.
     assert pose.odometry(odom(2.0, 0.0, 0.0, 10.3)) is None
     assert pose.pose() == pytest.approx(Pose2D(2.0, 3.0, math.pi / 2, 10.3))
+    # At a stamp (a scan's): where the robot was then, odometry interpolated; nothing for
+    # a stamp the odometry has not reached yet or has left behind.
+    assert pose.pose(10.2) == pytest.approx(Pose2D(2.0, 2.5, math.pi / 2, 10.2))
+    assert pose.pose(10.35) is None and pose.pose(9.0) is None
     # An odometry pose in the map frame, and a fix in the odom frame: rejected, not used.
     assert 'foreign frame' in pose.odometry(odom(7.0, 7.0, 0.0, 10.4, frame='map'))
     pose.pose_callback(fix(7.0, 7.0, 0.0, 10.4, frame='odom'))

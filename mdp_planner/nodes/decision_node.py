@@ -36,6 +36,7 @@ from mdp_planner.nodes.validation import (DropLog, check_laser_scan, check_occup
                                           check_path, check_roadmap_markers)
 
 MAX_PENDING_SCANS = 50
+SCAN_POSE_WAIT = 0.5       # [s] a scan waits this long for odometry to reach its stamp
 WORKER_PERIOD = 0.5        # [s wall] the worker wakes at least this often (belief relaxation)
 MARKER_PERIOD = 1.0        # [s wall] edge_beliefs is published at most this often
 STATUS_PERIOD = 1.0        # [s wall] an unchanged decision_status is repeated this often
@@ -205,15 +206,36 @@ class DecisionNode(Node):
             with self._lock:
                 self._dropped_scans += 1
             return
-        # Placed at the latest pose (None before the first odom); the decider checks it.
+        # Placed later, at the pose at its stamp (the worker asks once odometry has got
+        # there): the latest pose misplaced a turning robot's walls by decimetres at 3 m.
+        stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
         with self._lock:
-            pose = None if self._in_pose is None else self._in_pose.copy()
-            self._in_scans.append(Scan(pose, np.asarray(msg.ranges, dtype=np.float64),
-                                       float(msg.angle_min), float(msg.angle_increment),
-                                       float(msg.range_min), float(msg.range_max),
-                                       float(msg.angle_max)))
+            self._in_scans.append((stamp, Scan(None, np.asarray(msg.ranges, dtype=np.float64),
+                                               float(msg.angle_min), float(msg.angle_increment),
+                                               float(msg.range_min), float(msg.range_max),
+                                               float(msg.angle_max))))
             del self._in_scans[:-MAX_PENDING_SCANS]
         self._wake.set()
+
+    def _placed_scans(self, pending, now):
+        """Scans with their map-frame pose; those whose pose may still come stay pending."""
+        placed, waiting = [], []
+        for stamp, scan in pending:
+            pose = self.localization.pose(stamp)
+            if pose is None and now - stamp >= SCAN_POSE_WAIT:
+                # No odometry since the scan: the robot has not reported moving.
+                latest = self.localization.pose()
+                pose = latest if latest is not None and latest.stamp <= stamp else None
+            if pose is not None:
+                placed.append(scan._replace(pose=np.array(pose[:3])))
+            elif now - stamp < SCAN_POSE_WAIT:
+                waiting.append((stamp, scan))
+            else:
+                self.drops.drop('scan', 'no map-frame pose at its stamp; not used')
+        with self._lock:
+            self._in_scans[:0] = waiting
+            del self._in_scans[:-MAX_PENDING_SCANS]
+        return placed
 
     # ------------------------------------------------------------------ worker
     def _run(self):
@@ -249,8 +271,10 @@ class DecisionNode(Node):
                 reason = f'malformed map: {exc}'
             if reason is not None:
                 self.drops.drop('map', reason)
+        now = self.get_clock().now().nanoseconds * 1e-9
+        scans = self._placed_scans(scans, now)
         settings = DeciderSettings.from_dict(self.params.values) if changed else None
-        decision = self.decider.step(self.get_clock().now().nanoseconds * 1e-9,
+        decision = self.decider.step(now,
                                      settings=settings, roadmap=roadmap, grid=grid,
                                      plan=plan, pose=pose, scans=scans)
         self._log(decision)

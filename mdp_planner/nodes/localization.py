@@ -169,45 +169,67 @@ class MapPose:
             if self._odom and self._odom[-1][0] >= fix.stamp:
                 self._match_fix()
 
-    def _match_fix(self):
-        """Set map -> odom from the fix and the odometry pose at its stamp (lock held)."""
-        fix, odom = self._fix, self._odom
-        self._fix_pending = False
+    def _odom_at(self, stamp: float):
+        """Odometry pose (x, y, yaw) at ``stamp`` [s] and its gap [s] to the odometry (lock held).
+
+        Interpolated between the two odometry messages around ``stamp``; outside them, the
+        nearest one, with the gap to it.
+        """
+        odom = self._odom
         stamps = [e[0] for e in odom]
-        i = bisect.bisect_left(stamps, fix.stamp)
+        i = bisect.bisect_left(stamps, stamp)
         if i == len(odom):
             i -= 1
-        if i > 0 and stamps[i] > fix.stamp:
+        if i > 0 and stamps[i] > stamp:
             a, b = odom[i - 1], odom[i]
-            u = (fix.stamp - a[0]) / (b[0] - a[0])
-            at = (a[1] + u * (b[1] - a[1]), a[2] + u * (b[2] - a[2]),
-                  a[3] + u * wrap(b[3] - a[3]))
-            gap = 0.0
-        else:
-            at, gap = odom[i][1:], abs(stamps[i] - fix.stamp)
+            u = (stamp - a[0]) / (b[0] - a[0])
+            return (a[1] + u * (b[1] - a[1]), a[2] + u * (b[2] - a[2]),
+                    a[3] + u * wrap(b[3] - a[3])), 0.0
+        return odom[i][1:], abs(stamps[i] - stamp)
+
+    def _match_fix(self):
+        """Set map -> odom from the fix and the odometry pose at its stamp (lock held)."""
+        self._fix_pending = False
+        at, gap = self._odom_at(self._fix.stamp)
         if gap > MAX_FIX_GAP:
             self._map_odom = None  # cannot relate the fix to odometry: use it as it is
             return
-        self._map_odom = compose(fix[:3], inverse(at))
+        self._map_odom = compose(self._fix[:3], inverse(at))
 
     # ------------------------------------------------------------------ queries
-    def pose(self) -> Optional[Pose2D]:
-        """Return where the robot is in the map, a Pose2D (x, y, yaw, stamp [s]), or None."""
+    def pose(self, stamp: Optional[float] = None) -> Optional[Pose2D]:
+        """Where the robot is in the map, a Pose2D (x, y, yaw, stamp [s]), or None.
+
+        ``stamp`` [s]: where it was then (a sensor reading's stamp), as tf2 answers a
+        lookup at a time; None until the odometry (or TF) reaches that stamp, or once it has
+        left the history. Without ``stamp``: the latest pose.
+        """
         if self.source == 'tf':
-            return self._lookup()
+            return self._lookup(stamp)
         with self._lock:
+            if stamp is not None:
+                if self._map_odom is None:  # a fix not related to odometry: it, near its time
+                    fix = self._fix
+                    return fix if fix and abs(fix.stamp - stamp) <= MAX_FIX_GAP else None
+                if not self._odom or not self._odom[0][0] <= stamp <= self._odom[-1][0]:
+                    return None
+                at, _ = self._odom_at(stamp)
+                return Pose2D(*compose(self._map_odom, at), stamp)
             if self._map_odom is not None and self._odom:
                 last = self._odom[-1]
                 if last[0] >= self._fix.stamp:
                     return Pose2D(*compose(self._map_odom, last[1:]), last[0])
             return self._fix
 
-    def _lookup(self) -> Optional[Pose2D]:
+    def _lookup(self, stamp: Optional[float] = None) -> Optional[Pose2D]:
         p = self._params
+        # Time zero: the latest transform tf2 has (as Nav2's getCurrentPose asks).
+        at = Time() if stamp is None else Time(nanoseconds=int(round(stamp * 1e9)))
         try:
-            # Time zero: the latest transform tf2 has (as Nav2's getCurrentPose asks).
-            tf = self._buffer.lookup_transform(p['frame_id'], p['base_frame_id'], Time())
+            tf = self._buffer.lookup_transform(p['frame_id'], p['base_frame_id'], at)
         except tf2_ros.TransformException as exc:
+            if stamp is not None and isinstance(exc, tf2_ros.ExtrapolationException):
+                return None  # not there yet (or no longer buffered): the caller may wait
             self._drop('tf', f'no transform {p["frame_id"]} -> {p["base_frame_id"]}: {exc}')
             return None
         t, q = tf.transform.translation, tf.transform.rotation
