@@ -68,7 +68,8 @@
     sighting_half_life: 30.0 # [s] a sighting's scans fade once no scan shows the blockage
     traverse_evidence: 1.0   # open pseudo-observations per traversal
     blocked_belief: 0.5      # below this an edge is reported as believed blocked
-    scan_block_distance: 0.12  # [m] a scan return this close to an edge blocks it
+    scan_block_distance: 0.2   # [m] a scan return this close to an edge blocks it: the
+                             # clearance edges keep from the map's walls (robot_radius)
     scan_min_hits: 3         # returns needed near an edge
     node_reached_distance: 0.3  # [m] the robot is at a roadmap node this close
     switch_margin: 0.1       # hysteresis: a new route must save more than 10 %

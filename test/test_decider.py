@@ -253,7 +253,7 @@ def test_garbage_scans_are_counted_and_ignored():
     np.testing.assert_allclose(d.beliefs.mean, 0.95)
     np.testing.assert_allclose(out.status['route_nodes'], [0, 1, 2, 3])
     # Legal scans with a few inf / NaN beams and nothing near an edge change nothing.
-    ranges = np.full(N_BEAMS, 3.0)
+    ranges = np.full(N_BEAMS, 3.3)                   # 0.3 m beyond the farthest node
     ranges[::3], ranges[1::7] = np.inf, np.nan
     out = run.step(scans=[scan(ranges)])
     assert out.rejected == [] and d.rejected_scans == 10

@@ -185,11 +185,6 @@ def test_start_facing_away_from_a_doorway(executor, tmp_path, turn):
     check_arrival(record, code, out)
 
 
-# Known failure on this machine today, at this session's start commit (82c2183) as much as
-# now: the decision layer switches away from the blocker only when the robot is at it
-# (10-14 s of sim time after the drop), and the robot then grazes the blocker's corner.
-# Runs and reports (XPASS when it passes); the cause is open work, not hidden.
-@pytest.mark.xfail(reason='late reroute at the demo blocker: fails at 82c2183 too', strict=False)
 def test_blocked_corridor_reroutes(executor, tmp_path):
     record, plans, code, out = drive(executor, tmp_path, DEFAULT_MAP, (-2.0, -0.5, 0.0),
                                      (1.9, 0.5, 0.0), '--demo-blocker')
@@ -210,11 +205,6 @@ def test_multi_process(executor, tmp_path):
     check_arrival(record, code, out)
 
 
-# Known failure on this machine today, at 82c2183 as much as now: after the empty plan for a
-# goal outside the map the robot, still driving to the previous goal, takes 7-9 commands
-# (not 3) to stop, because decision_node's route for the previous goal lands after it.
-@pytest.mark.xfail(reason='slow stop on an empty plan while moving: fails at 82c2183 too',
-                   strict=False)
 def test_bad_goals_give_empty_plans_and_nodes_keep_running(executor, tmp_path):
     watcher = PlanWatcher(executor)
     cmd = STACK + ['--serve', '--timeout', '60']

@@ -57,7 +57,11 @@ class DeciderSettings:
     traverse_evidence: float = 1.0        # open pseudo-observations per traversal
     max_evidence: float = 500.0           # cap on the evidence beyond the prior
     blocked_belief: float = 0.5           # below this an edge is reported blocked
-    scan_block_distance: float = 0.12     # [m] a return this close to an edge blocks it
+    # [m] a return this close to an edge blocks it. Edges keep robot_radius from the map's
+    # walls; an obstacle nearer than that takes the edge away as a wall would (at 0.12 m
+    # a box's face seen at a grazing angle gave fewer than scan_min_hits returns that
+    # close, and the robot drove up to it before rerouting).
+    scan_block_distance: float = 0.2
     scan_min_hits: int = 3                # returns near an edge that block it
     node_reached_distance: float = 0.3    # [m] at a roadmap node this close
     switch_margin: float = 0.1            # hysteresis: a new route must save this fraction
