@@ -1,6 +1,6 @@
 """The stack's console: progress and summary on the terminal, node INFO lines in the log.
 
-One drive with one process per node (``--processes``; test_bag drives in one process),
+One drive in one process (``--one-process``: the log sink and the nodes' loggers share it),
 and the Console itself: a warning printed while the progress line is up stays whole.
 """
 
@@ -14,7 +14,7 @@ from mdp_planner.bringup.console import Console
 
 
 def test_terminal_has_progress_and_summary_and_the_log_has_the_info_lines(executor, tmp_path):
-    cmd = [sys.executable, '-m', 'mdp_planner.bringup', '--processes', '--map',
+    cmd = [sys.executable, '-m', 'mdp_planner.bringup', '--one-process', '--map',
            str(DEFAULT_MAP), '--timeout', '120', '--record', str(tmp_path / 'run.json')]
     code, out = run_while_spinning(executor, cmd, 180)
     assert code == 0, out[-3000:]

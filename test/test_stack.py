@@ -48,6 +48,11 @@ class PlanWatcher:
         self.node.create_subscription(Twist, 'cmd_vel', self.cmds.append, RELIABLE)
         self.goal_pub = self.node.create_publisher(PoseStamped, 'goal_pose', RELIABLE)
 
+    def planner_listens(self) -> bool:
+        """planner_node subscribes goal_pose (not only navigator_node, which starts sooner)."""
+        infos = self.node.get_subscriptions_info_by_topic(self.goal_pub.topic_name)
+        return any(info.node_name == 'planner_node' for info in infos)
+
     def send_goal(self, x, y, yaw=0.0):
         msg = PoseStamped()
         msg.header.frame_id = 'map'
@@ -198,9 +203,9 @@ def test_blocked_corridor_reroutes(executor, tmp_path):
     assert gap.min() > 0.25 + 0.1
 
 
-def test_multi_process(executor, tmp_path):
+def test_one_process(executor, tmp_path):
     record, plans, code, out = drive(executor, tmp_path, DEFAULT_MAP, (-2.0, -0.5, 0.0),
-                                     (0.55, 0.55, 0.0), '--processes', timeout=90)
+                                     (0.55, 0.55, 0.0), '--one-process', timeout=90)
     assert plans
     check_arrival(record, code, out)
 
@@ -211,8 +216,7 @@ def test_bad_goals_give_empty_plans_and_nodes_keep_running(executor, tmp_path):
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
     try:
-        assert spin_until(executor, lambda: watcher.goal_pub.get_subscription_count() > 0,
-                          timeout=30)
+        assert spin_until(executor, watcher.planner_listens, timeout=30)
         # Inside a pillar, then outside the map; a good goal between them, since an empty
         # plan identical to the latched one is not republished.
         for bad in ((0.0, 0.0), (50.0, 50.0)):

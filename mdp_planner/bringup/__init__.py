@@ -1,8 +1,10 @@
 """stack: run the whole mdp_planner stack, drive one goal, print a summary.
 
-All five nodes (map, planner, decision, controller, sim) start from one parameter file,
-either in this process (one executor thread per node) or each in its own process
-(``--processes``, talking over DDS exactly as on separate machines), optionally in a
+All the nodes (map, planner, decision, controller, sim, navigator) start from one
+parameter file, each in its own process (talking over DDS exactly as on separate
+machines, as ``ros2 launch`` runs them) or with ``--one-process`` in this one (one executor
+thread per node: less memory, but the nodes share one interpreter lock, and on 2 cores
+decision_node's worker then spent most of a drive waiting for it), optionally in a
 namespace (``--namespace``). Everything runs on sim time from sim_node's ``/clock``, so a
 drive of minutes takes seconds. The bringup's own settings (``--map``, ``--start``, each
 ``-p``) win over the parameter file in both modes. Exit status 0 only when the robot
@@ -54,7 +56,10 @@ def parse_args(argv=None):
     p.add_argument('--timeout', type=float, default=180.0, help='wall-clock limit [s]')
     p.add_argument('--record', default='', help='write the run record (JSON) here')
     p.add_argument('--png', default='', help='render the run to this PNG')
-    p.add_argument('--processes', action='store_true', help='one process per node')
+    p.add_argument('--processes', action='store_true', default=True,
+                   help='one process per node (the default)')
+    p.add_argument('--one-process', dest='processes', action='store_false',
+                   help='every node in this process, one executor thread each')
     p.add_argument('--namespace', default='', metavar='NS',
                    help='run every node (and the monitor) in this namespace, e.g. /robot1; '
                    'sim time stays on the global /clock')
