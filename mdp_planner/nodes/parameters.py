@@ -149,10 +149,13 @@ class ParameterSet:
             except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
                 errors.append(self._describe_rejection(spec, overrides.get(spec.name), exc))
         if errors:
-            for error in errors:
-                node.get_logger().error(error)
-            raise ParameterError('; '.join(errors))
+            self._fail(errors)
         self._on_change = on_change
+
+    def _fail(self, errors):
+        for error in errors:
+            self._node.get_logger().error(error)
+        raise ParameterError('; '.join(errors))
 
     @staticmethod
     def _describe_rejection(spec: Param, override, exc) -> str:
@@ -161,6 +164,21 @@ class ParameterSet:
         reason = spec.coerce(value)[1] if override is not None else None
         return (f'invalid parameter {spec.name}={value!r}: {reason or exc} '
                 f'(allowed: {spec.allowed()}); the node cannot start')
+
+    def validate(self, names: Sequence[str]):
+        """Check the values of ``names`` again, now; ParameterError (logged) for a bad one.
+
+        For checks a node defers while unconfigured (map_node reads its files at configure).
+        """
+        errors = []
+        for name in names:
+            spec, value = self._specs[name], self.values[name]
+            error = spec.coerce(value)[1]
+            if error:
+                errors.append(self._describe_rejection(spec, Parameter(name, value=value),
+                                                       error))
+        if errors:
+            self._fail(errors)
 
     def __getitem__(self, name):
         return self.values[name]
