@@ -22,7 +22,6 @@ import numpy as np
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry, Path
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
 from sensor_msgs.msg import LaserScan
 
 from mdp_planner import package_paths
@@ -30,6 +29,7 @@ from mdp_planner.core.observation import ObservationConfig, action_to_command, b
 from mdp_planner.core.pure_pursuit import PathTracker, PurePursuit, to_robot_frame
 from mdp_planner.nodes import localization
 from mdp_planner.nodes.conversions import msg_to_points
+from mdp_planner.nodes.lifecycle import ManagedNode
 from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
@@ -48,7 +48,7 @@ WATCHDOG_PERIOD = 0.25       # [s wall] how often the wall-clock watchdog looks
 WATCHDOG_MIN_SILENCE = 1.0   # [s wall] odometry silence that always stops the robot
 
 
-class ControllerNode(Node):
+class ControllerNode(ManagedNode):
     """Local controller: route + odom + scan in, cmd_vel out at a fixed rate."""
 
     def __init__(self, **kwargs):
@@ -87,7 +87,13 @@ class ControllerNode(Node):
             Param('frame_id', 'map', 'The map frame: routes and plans must be in it, the '
                   'robot steers on its pose in it', check=check_frame),
             *localization.PARAMS,
-        ], on_change=self._on_params_changed)
+        ], on_change=self.when_configured(self._on_params_changed))
+        self.drops = DropLog(self.get_logger())
+        self.last_step_s = 0.0  # wall time of the last control step [s]
+        self.autostart()
+
+    def configure(self):
+        """Load the controller, make the pose source, topics and the (stopped) timers."""
         self.model: Optional[TD3] = None
         self.obs_config = ObservationConfig()
         self.active = 'pure_pursuit'
@@ -103,22 +109,41 @@ class ControllerNode(Node):
         self._tracker: Optional[PathTracker] = None
         self._pursuit = self._make_pursuit()
         self._stopped = True  # the last published command was zero (or none yet)
-        self.drops = DropLog(self.get_logger())
         self.localization = MapPose(self, self.params, self.drops.drop)
         self._arrived = False
         self._careful_until = 0.0  # path arc length [m] up to which recovery tracking holds
-        self.last_step_s = 0.0  # wall time of the last control step [s]
-        self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', RELIABLE)
+        self.cmd_pub = self.create_lifecycle_publisher(Twist, 'cmd_vel', RELIABLE)
         self.create_subscription(Path, 'route', self.route_callback, RELIABLE)
         self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
         self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
         self.create_subscription(LaserScan, 'scan', self.scan_callback, SENSOR)
-        self._timer = self.create_timer(1.0 / self.params['control_rate'], self.timer_callback)
+        self._timer = self._make_timer()
         # On sim time the control timer stops with the simulator's clock; this one does not.
-        self.create_timer(WATCHDOG_PERIOD, self.watchdog_callback,
-                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._watchdog = self.create_timer(WATCHDOG_PERIOD, self.watchdog_callback,
+                                           clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._watchdog.cancel()
+
+    def activate(self):
+        """Start the control and watchdog timers."""
+        self._stopped = True
+        self._timer.reset()
+        self._watchdog.reset()
+
+    def deactivate(self):
+        """Stop the timers and the robot: one zero Twist."""
+        self._timer.cancel()
+        self._watchdog.cancel()
+        self.cmd_pub.publish(Twist())
+        self._stopped = True
 
     # ------------------------------------------------------------------ parameters
+    def _make_timer(self):
+        """The control timer at ``control_rate`` (node clock), running only while active."""
+        timer = self.create_timer(1.0 / self.params['control_rate'], self.timer_callback)
+        if not self.is_active:
+            timer.cancel()
+        return timer
+
     def _make_pursuit(self) -> PurePursuit:
         p = self.params
         pp = PurePursuit(p['lookahead'], p['max_linear_speed'], p['max_angular_speed'],
@@ -178,8 +203,7 @@ class ControllerNode(Node):
             self._pursuit = self._make_pursuit()
         if 'control_rate' in names:
             self.destroy_timer(self._timer)
-            self._timer = self.create_timer(1.0 / self.params['control_rate'],
-                                            self.timer_callback)
+            self._timer = self._make_timer()
 
     # ------------------------------------------------------------------ inputs
     def _now(self) -> float:

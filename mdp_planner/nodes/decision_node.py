@@ -19,7 +19,6 @@ import time
 import numpy as np
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry, Path
-from rclpy.node import Node
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
@@ -28,6 +27,7 @@ from mdp_planner.core.decider import PRIORS, SOLVERS, Decider, DeciderSettings, 
 from mdp_planner.nodes import localization
 from mdp_planner.nodes.conversions import (edge_belief_markers, markers_to_graph, msg_to_grid,
                                            msg_to_points, path_to_msg)
+from mdp_planner.nodes.lifecycle import ManagedNode
 from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
@@ -121,7 +121,7 @@ def _parameters():
     ]
 
 
-class DecisionNode(Node):
+class DecisionNode(ManagedNode):
     """Keep edge beliefs from scans and odometry; publish the best-expected-time route."""
 
     def __init__(self, **kwargs):
@@ -129,6 +129,14 @@ class DecisionNode(Node):
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
+        self._worker = None
+        self.params = ParameterSet(self, _parameters(),
+                                   on_change=self.when_configured(self._on_params))
+        self.drops = DropLog(self.get_logger())
+        self.autostart()
+
+    def configure(self):
+        """A fresh decider, the pose source, topics and the worker thread."""
         # Inputs, written by callbacks under the lock and taken by the worker.
         self._in_roadmap = None
         self._in_grid = None
@@ -137,24 +145,38 @@ class DecisionNode(Node):
         self._in_scans = []
         self._dropped_scans = 0
         self._params_changed = False
+        self._route = None         # the last route decided, published again on activate
         self.last_status = {}
         self._last_marker = -math.inf
         self._last_status = -math.inf
-
-        self.params = ParameterSet(self, _parameters(), on_change=self._on_params)
-        self.drops = DropLog(self.get_logger())
         self.localization = MapPose(self, self.params, self.drops.drop)
         self.decider = Decider(DeciderSettings.from_dict(self.params.values))
-        self.route_pub = self.create_publisher(Path, 'route', RELIABLE)
-        self.status_pub = self.create_publisher(String, 'decision_status', RELIABLE)
-        self.beliefs_pub = self.create_publisher(MarkerArray, 'edge_beliefs', LATCHED)
+        self.route_pub = self.create_lifecycle_publisher(Path, 'route', RELIABLE)
+        self.status_pub = self.create_lifecycle_publisher(String, 'decision_status', RELIABLE)
+        self.beliefs_pub = self.create_lifecycle_publisher(MarkerArray, 'edge_beliefs', LATCHED)
         self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED)
         self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
         self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
         self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
         self.create_subscription(LaserScan, 'scan', self.scan_callback, SENSOR)
+        self._stop.clear()
         self._worker = threading.Thread(target=self._run, name='decision', daemon=True)
         self._worker.start()
+
+    def activate(self):
+        """Publish the route decided while inactive (the next one may be long in coming)."""
+        with self._lock:
+            route = self._route
+        if route is not None:
+            self._publish_route(route)
+
+    def cleanup(self):
+        """Stop the worker thread."""
+        self._stop.set()
+        self._wake.set()
+        if self._worker is not None and self._worker.is_alive():
+            self._worker.join(timeout=2.0)
+        self._worker = None
 
     # ------------------------------------------------------------------ callbacks (quick)
     def _on_params(self, names):
@@ -256,8 +278,9 @@ class DecisionNode(Node):
         self._log(decision)
         frame = self.params['frame_id']
         if decision.route is not None:
-            self.route_pub.publish(path_to_msg(decision.route, frame,
-                                               self.get_clock().now().to_msg()))
+            with self._lock:
+                self._route = decision.route
+            self._publish_route(decision.route)
         status = decision.status
         if status is not None and 'rejected_scans' in status:
             status['rejected_scans'] += dropped_scans      # and those dropped here
@@ -283,6 +306,10 @@ class DecisionNode(Node):
         for what, problem in decision.ignored:
             self.drops.drop(what, problem)
 
+    def _publish_route(self, route):
+        self.route_pub.publish(path_to_msg(route, self.params['frame_id'],
+                                           self.get_clock().now().to_msg()))
+
     def _publish_beliefs(self, frame):
         wall = time.monotonic()
         if wall - self._last_marker < MARKER_PERIOD:
@@ -292,13 +319,6 @@ class DecisionNode(Node):
         self.beliefs_pub.publish(edge_belief_markers(
             rm.nodes, rm.edges, self.decider.beliefs.mean, frame,
             self.get_clock().now().to_msg()))
-
-    def destroy_node(self):
-        self._stop.set()
-        self._wake.set()
-        if self._worker.is_alive():
-            self._worker.join(timeout=2.0)
-        return super().destroy_node()
 
 
 def main(args=None):

@@ -31,7 +31,6 @@ from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.srv import LoadMap
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
@@ -43,7 +42,8 @@ from mdp_planner.core.occupancy import (MAX_CELLS, MAX_IMAGE_BYTES, MapFile, Map
 from mdp_planner.core.roadmap import (CONNECTIONS, DEFAULT_SAMPLER, NARROW_FRACTION,
                                       PASSAGE_WIDTH, SAMPLERS, build_prm)
 from mdp_planner.nodes.conversions import grid_to_msg, msg_to_grid, roadmap_to_markers
-from mdp_planner.nodes.parameters import Param, ParameterError, ParameterSet
+from mdp_planner.nodes.lifecycle import ManagedNode
+from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED
 from mdp_planner.nodes.spin import spin_node
 from mdp_planner.nodes.validation import DropLog, check_frame, check_occupancy_grid
@@ -115,51 +115,56 @@ class _Load:
     result: object = None             # {'map': grid, 'keepout': mask or None} or an error
 
 
-class MapNode(Node):
-    """Serve a map (from a map_server YAML or another node's topic) and its roadmap."""
+class MapNode(ManagedNode):
+    """Serve a map (from a map_server YAML or another node's topic) and its roadmap.
+
+    Configure reads the map files (a file that does not load fails it, with the reason)
+    and starts the roadmap build; activate publishes the map, keepout mask and roadmap.
+    """
 
     def __init__(self, **kwargs):
         super().__init__('map_node', **kwargs)
         self._lock = threading.Lock()
-        self._generation = 0       # a newer build makes older results stale
-        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='roadmap')
-        self._loader = ThreadPoolExecutor(max_workers=1, thread_name_prefix='map_load')
-        self._load_generation = 0  # a newer load request makes older results stale
-        self._loads_done = []      # _Load jobs the loader finished, for the executor thread
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)  # sim time may stand still
-        self._rebuild_timer = None
-        self._last_rebuild = -math.inf  # [s monotonic] last roadmap build for a topic map
-        self._map_pending = False  # a topic map arrived that the roadmap does not cover yet
+        self._drops = DropLog(self.get_logger())
+        self._generation = 0       # a newer build makes older results stale
+        self._load_generation = 0  # a newer load request makes older results stale
         self.grid = None
         self.keepout = None
         self.served = None         # (yaml_filename, keepout_filename) of the served maps
         self.roadmap = None
         self.map_msg = None        # the map last published (file source)
+        self.map_pub = None        # file source only: a topic map is another node's
         self.maps_received = 0     # topic source: distinct maps taken
         self.maps_dropped = 0      # topic source: maps rejected by check_occupancy_grid
+        self.params = ParameterSet(self, self._parameter_specs(),
+                                   on_change=self.when_configured(self._on_params_changed))
+        self.autostart()
+
+    def configure(self):
+        """Read the map files (MapLoadError, ParameterError), start the roadmap, serve."""
+        self._loads_done = []      # _Load jobs the loader finished, for the executor thread
+        self._rebuild_timer = None
+        self._last_rebuild = -math.inf  # [s monotonic] last roadmap build for a topic map
+        self._map_pending = False  # a topic map arrived that the roadmap does not cover yet
         self._keepout_published = False
-        self._declared = False     # parameter file errors are logged by ParameterSet itself
-        self._drops = DropLog(self.get_logger())
-        self.map_pub = None        # file source only: a topic map is another node's
-        self.keepout_pub = self.create_publisher(OccupancyGridMsg, 'keepout_mask', LATCHED)
-        self.roadmap_pub = self.create_publisher(MarkerArray, 'roadmap', LATCHED)
+        self._roadmap_msg = None   # the newest roadmap built, published once active
+        self.grid = self.keepout = self.served = self.roadmap = self.map_msg = None
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='roadmap')
+        self._loader = ThreadPoolExecutor(max_workers=1, thread_name_prefix='map_load')
+        # The file checks wait for configure (a lifecycle manager may set the files first).
+        # No silent fall back to the embedded map: a file that does not load fails here.
+        self.params.validate(FILE_PARAMS)
+        self.keepout_pub = self.create_lifecycle_publisher(OccupancyGridMsg, 'keepout_mask',
+                                                           LATCHED)
+        self.roadmap_pub = self.create_lifecycle_publisher(MarkerArray, 'roadmap', LATCHED)
+        if not self.from_topic:
+            self.map_pub = self.create_lifecycle_publisher(OccupancyGridMsg, 'map', LATCHED)
         self._loaded_guard = self.create_guard_condition(self._on_load_done)
-        try:
-            self.params = ParameterSet(self, self._parameter_specs(),
-                                       on_change=self._on_params_changed)
-            self._declared = True
-            if not self.from_topic:
-                self.map_pub = self.create_publisher(OccupancyGridMsg, 'map', LATCHED)
-            self._warn_ignored_n_samples()
-            paths = self._file_params()
-            self._apply_maps(paths, self._decode(paths, (None, None)))
-            self._schedule_roadmap()
-        except (MapLoadError, ParameterError) as exc:
-            if isinstance(exc, MapLoadError):  # ParameterSet logged its own errors
-                self.get_logger().error(f'cannot load the map: {exc}; the node cannot start')
-            # No silent fall back to the embedded map: the node does not start.
-            self.destroy_node()
-            raise
+        self._warn_ignored_n_samples()
+        paths = self._file_params()
+        self._apply_maps(paths, self._decode(paths, (None, None)))
+        self._schedule_roadmap()
         # A waiting load_map call must not hold the default group: the loader's guard
         # condition, the parameter services and the subscriptions run meanwhile.
         self.create_service(LoadMap, '~/load_map', self.load_map_callback,
@@ -173,6 +178,22 @@ class MapNode(Node):
                             else DurabilityPolicy.VOLATILE)))
             self.get_logger().info(f'map_source is topic: waiting for a map on '
                                    f'{self.resolve_topic_name(topic)}')
+
+    def activate(self):
+        """Publish what configure loaded (and the roadmap, once built)."""
+        self._publish_maps({'map', 'keepout'})
+        with self._lock:
+            msg = self._roadmap_msg
+        if msg is not None:
+            self.roadmap_pub.publish(msg)
+
+    def cleanup(self):
+        """Drop the queued loads and builds (a running build finishes unpublished)."""
+        self.map_pub = None
+        with self._lock:
+            self._generation += 1  # a build still running is stale
+        self._loader.shutdown(wait=False, cancel_futures=True)
+        self._worker.shutdown(wait=False, cancel_futures=True)
 
     def _parameter_specs(self):
         return [
@@ -268,10 +289,12 @@ class MapNode(Node):
 
         The raster is decoded later, off the executor thread (see :meth:`_request_load`).
         """
+        if self.lifecycle_state == 'unconfigured':
+            return None  # read when configuring, which fails with the reason
         try:
             MapFile.read(self._resolve(path), self._limits())
         except (MapLoadError, OSError) as exc:
-            if self._declared:
+            if self.configured:
                 # A runtime `ros2 param set` shows the reason only to its caller; the
                 # node's own log is where an operator looks when the map did not change.
                 self.get_logger().error(
@@ -407,6 +430,8 @@ class MapNode(Node):
         self._publish_maps(set(changes))
 
     def _publish_maps(self, which):
+        if not self.is_active:
+            return  # activate publishes what is served then
         frame = self.params['frame_id']
         stamp = self.get_clock().now().to_msg()
         if 'map' in which and self.map_pub is not None:
@@ -451,6 +476,8 @@ class MapNode(Node):
         return response
 
     def _check_map_url(self, url: str):
+        if not self.is_active:  # as Nav2's map_server
+            return UNDEFINED_FAILURE, 'map_node is not active'
         if self.from_topic:
             return UNDEFINED_FAILURE, (f'map_source is topic: the map comes from '
                                        f'{self.params["map_topic"]}, not from a file')
@@ -554,28 +581,23 @@ class MapNode(Node):
         except Exception as exc:  # a failed build must never kill the node
             self.get_logger().error(f'roadmap build failed: {exc}')
             return
+        msg = roadmap_to_markers(roadmap.nodes, roadmap.edges, values['frame_id'],
+                                 self.get_clock().now().to_msg())
         with self._lock:
             if generation != self._generation:
                 return  # a newer map or parameter set is already being built
-            self.roadmap = roadmap  # under the lock: no newer build may slip in between
+            # Under the lock: no newer build may slip in between.
+            self.roadmap, self._roadmap_msg = roadmap, msg
         if len(roadmap.nodes) == 0:
             self.get_logger().warning('the map has no free space for the robot: '
-                                      'publishing an empty roadmap')
-        msg = roadmap_to_markers(roadmap.nodes, roadmap.edges, values['frame_id'],
-                                 self.get_clock().now().to_msg())
-        self.roadmap_pub.publish(msg)
+                                      'the roadmap is empty')
         n_comp = len(np.unique(roadmap.components())) if len(roadmap.nodes) else 0
-        self.get_logger().info(
-            f'published roadmap: {len(roadmap.nodes)} nodes, {len(roadmap.edges)} edges, '
-            f'{n_comp} components, built in {elapsed * 1000:.0f} ms')
-
-    def _shutdown_workers(self):
-        self._loader.shutdown(wait=False, cancel_futures=True)
-        self._worker.shutdown(wait=False, cancel_futures=True)
-
-    def destroy_node(self):
-        self._shutdown_workers()
-        return super().destroy_node()
+        what = f'{len(roadmap.nodes)} nodes, {len(roadmap.edges)} edges, {n_comp} components'
+        active = self.is_active  # else activate publishes it
+        if active:
+            self.roadmap_pub.publish(msg)
+        self.get_logger().info(f'{"published" if active else "built"} roadmap: {what}, '
+                               f'built in {elapsed * 1000:.0f} ms')
 
 
 def main(args=None):

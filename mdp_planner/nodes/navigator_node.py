@@ -26,7 +26,6 @@ from rcl_interfaces.msg import Log
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
-from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from rclpy.time import Time
@@ -37,6 +36,7 @@ from mdp_planner.core.navigation import (ABORTED, CANCELED, SUCCEEDED, Navigatio
                                          NavigatorSettings, Outcome, ends_near, invalid_goal)
 from mdp_planner.nodes import localization
 from mdp_planner.nodes.conversions import msg_to_points, yaw_to_quaternion
+from mdp_planner.nodes.lifecycle import ManagedNode
 from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
@@ -108,15 +108,20 @@ class _Goal:
         self.done = Future()
 
 
-class NavigatorNode(Node):
+class NavigatorNode(ManagedNode):
     """NavigateToPose over goal_pose / plan / route: feedback, outcome, cancel, preempt."""
 
     def __init__(self, **kwargs):
         super().__init__('navigator_node', **kwargs)
-        self.params = ParameterSet(self, PARAMS, on_change=self._on_params)
+        self.params = ParameterSet(self, PARAMS, on_change=self.when_configured(self._on_params))
         self._drops = DropLog(SimpleNamespace(warning=lambda m: self.get_logger().warning(m)))
-        self._goal = None           # the current _Goal (None before the first)
         self._goals = {}            # goal id -> _Goal, until its execute has answered
+        self.server = None
+        self.autostart()
+
+    def configure(self):
+        """Topics, the pose source and the navigate_to_pose server (goals taken when active)."""
+        self._goal = None           # the current _Goal (None before the first)
         self._collisions = None     # sim_node's contact count, when it publishes one
         self._pose_msg = None       # (stamp, Pose) of the last map-frame pose
         self._stop_pub = None       # unused: matched before it is needed (discovery is slow)
@@ -128,7 +133,6 @@ class NavigatorNode(Node):
         self._stop_pending = False  # a stop is out and decision_node has not answered it
         self._stopped_goal = None   # (x, y) of a goal stopped by us; its replans are stopped
         self._clearing = None       # the pending clear_goal call of the last stop
-        self.server = None
         if NavigateToPose is None:
             self.get_logger().error(
                 f'nav2_msgs cannot be imported ({NAV2_MSGS_ERROR}): navigate_to_pose is not '
@@ -137,9 +141,9 @@ class NavigatorNode(Node):
             return
         self.planner_logger = logger_name(self.get_namespace(), self.params['planner_node_name'])
         self._clear_client = self._make_clear_client()
-        self.goal_pub = self.create_publisher(PoseStamped, 'goal_pose', RELIABLE)
-        self._stop_pub = self.create_publisher(Path, 'plan', LATCHED)
-        self._route_stop_pub = self.create_publisher(Path, 'route', RELIABLE)
+        self.goal_pub = self.create_lifecycle_publisher(PoseStamped, 'goal_pose', RELIABLE)
+        self._stop_pub = self.create_lifecycle_publisher(Path, 'plan', LATCHED)
+        self._route_stop_pub = self.create_lifecycle_publisher(Path, 'route', RELIABLE)
         self.create_subscription(PoseStamped, 'goal_pose', self.goal_pose_callback, RELIABLE)
         self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
         self.create_subscription(Path, 'route', self.route_callback, RELIABLE)
@@ -150,10 +154,25 @@ class NavigatorNode(Node):
         self.create_subscription(Log, '/rosout', self.rosout_callback, ROSOUT_NEW)
         self.server = ActionServer(
             self, NavigateToPose, 'navigate_to_pose', execute_callback=self.execute_callback,
-            goal_callback=lambda request: GoalResponse.ACCEPT,
-            handle_accepted_callback=self.accepted_callback,
+            goal_callback=self.goal_callback, handle_accepted_callback=self.accepted_callback,
             cancel_callback=self.cancel_callback)
         self._timer = self._make_timer()
+
+    def deactivate(self):
+        """Abort the goal being driven to, stopping the robot."""
+        if self._active() is not None:
+            self._finish(self._goal, self._goal.nav.end(Outcome(
+                ABORTED, error_msg='navigator_node deactivated', stop=True)))
+
+    def cleanup(self):
+        """Answer the goals still waiting; destroy the action server."""
+        for goal in self._goals.values():
+            if not goal.done.done():
+                goal.done.set_result(Outcome(ABORTED, error_msg='navigator_node is shutting '
+                                             'down'))
+        if self.server is not None:
+            self.server.destroy()
+            self.server = None
 
     # ------------------------------------------------------------------ parameters
     def _make_timer(self):
@@ -190,6 +209,14 @@ class NavigatorNode(Node):
         return goal.nav if goal is not None and goal.nav.active else None
 
     # ------------------------------------------------------------------ action
+    def goal_callback(self, request):
+        """Take goals while active (as Nav2's bt_navigator), reject them otherwise."""
+        if self.is_active:
+            return GoalResponse.ACCEPT
+        self.get_logger().warning('navigate_to_pose: navigator_node is not active; goal '
+                                  'rejected')
+        return GoalResponse.REJECT
+
     def accepted_callback(self, handle):
         """A new goal: preempt the current one, check this one, start executing it."""
         now = self._now()
@@ -354,7 +381,7 @@ class NavigatorNode(Node):
             return  # discovery; the planning timeout covers a planner that never comes
         # The stops are done with: a node started later must not take one for news.
         for pub in self._used_stop_pubs:
-            self.destroy_publisher(pub)
+            self.destroy_lifecycle_publisher(pub)
         self._used_stop_pubs, self._echoes['plan'] = [], 0
         self._stop_pending = False
         msg = PoseStamped()
@@ -389,8 +416,8 @@ class NavigatorNode(Node):
         # load): the next stop goes out on one made now, the used one keeps this stop.
         if not via_planner:
             self._used_stop_pubs.append(self._stop_pub)
-            self._stop_pub = self.create_publisher(Path, 'plan', LATCHED)
-        self._route_stop_pub = self.create_publisher(Path, 'route', RELIABLE)
+            self._stop_pub = self.create_lifecycle_publisher(Path, 'plan', LATCHED)
+        self._route_stop_pub = self.create_lifecycle_publisher(Path, 'route', RELIABLE)
         self._stopped_goal = tuple(goal_xy)
         plan = 'asked of planner_node (clear_goal)' if via_planner else 'published'
         self.get_logger().info(f'stopping the robot ({why}): empty route published, empty '
@@ -430,15 +457,6 @@ class NavigatorNode(Node):
         feedback.number_of_recoveries = min(progress.number_of_recoveries, 2**15 - 1)
         feedback.distance_remaining = float(progress.distance_remaining)
         goal.handle.publish_feedback(feedback)
-
-    def destroy_node(self):
-        for goal in self._goals.values():
-            if not goal.done.done():
-                goal.done.set_result(Outcome(ABORTED, error_msg='navigator_node is shutting '
-                                             'down'))
-        if self.server is not None:
-            self.server.destroy()
-        return super().destroy_node()
 
 
 def _xy(msg: PoseStamped):

@@ -30,7 +30,6 @@ from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
-from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
@@ -44,6 +43,7 @@ from mdp_planner.core.smoothing import METHODS
 from mdp_planner.nodes import localization
 from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_grid, path_to_msg,
                                            quaternion_to_yaw)
+from mdp_planner.nodes.lifecycle import ManagedNode
 from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
@@ -193,7 +193,7 @@ class _Goal:
     error: str = ''
 
 
-class PlannerNode(Node):
+class PlannerNode(ManagedNode):
     """Plan from the robot to each goal and publish the plan (latched); plan on request.
 
     The start is the robot's map-frame pose (else ``initialpose``, else the ``start``
@@ -217,6 +217,18 @@ class PlannerNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('planner_node', **kwargs)
+        # Not self.get_logger() itself: resolved at each drop, so a replaced logger hears it.
+        self._drops = DropLog(SimpleNamespace(warning=lambda m: self.get_logger().warning(m)))
+        self.plans_published = 0
+        self.goals_superseded = 0
+        self.dropped = Counter()    # messages dropped at the boundary, per topic
+        self.compute_path_server = None
+        self._worker = None
+        self.params = ParameterSet(self, PARAMS, on_change=self.when_configured(self._on_params))
+        self.autostart()
+
+    def configure(self):
+        """Fresh planning state, the pose source, topics, services and the worker thread."""
         self.planner = GlobalPlanner()
         self._cond = threading.Condition()
         self._inbox = {}            # latest unprocessed map / roadmap / keepout messages
@@ -232,14 +244,8 @@ class PlannerNode(Node):
         self._pose_seen = False     # the map-frame robot pose has been there
         self._initial = None        # (x, y, yaw) from initialpose
         self._last_key = None       # what was last published, to skip identical replans
-        # Not self.get_logger() itself: resolved at each drop, so a replaced logger hears it.
-        self._drops = DropLog(SimpleNamespace(warning=lambda m: self.get_logger().warning(m)))
         self._grace = None          # the one timer that replans when START_GRACE is over
-        self.plans_published = 0
-        self.goals_superseded = 0
-        self.dropped = Counter()    # messages dropped at the boundary, per topic
         self.last_plan = None       # the core Plan behind the last publication
-        self.params = ParameterSet(self, PARAMS, on_change=self._on_params)
         self.localization = MapPose(self, self.params, self._drop)
         # The worker triggers this after answering a request: it wakes the executor, which
         # then resumes the service coroutine awaiting the answer. Both in a reentrant group:
@@ -248,7 +254,7 @@ class PlannerNode(Node):
         self._requests_group = ReentrantCallbackGroup()
         self._answered = self.create_guard_condition(lambda: None,
                                                      callback_group=self._requests_group)
-        self.plan_pub = self.create_publisher(Path, 'plan', LATCHED)
+        self.plan_pub = self.create_lifecycle_publisher(Path, 'plan', LATCHED)
         self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
         self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED)
         self.create_subscription(OccupancyGridMsg, 'keepout_mask', self.keepout_callback,
@@ -261,7 +267,6 @@ class PlannerNode(Node):
                             callback_group=self._requests_group)
         self.create_service(Trigger, '~/clear_goal', self.clear_goal_callback,
                             callback_group=self._requests_group)
-        self.compute_path_server = None
         if ComputePathToPose is None:
             self.get_logger().error(
                 f'nav2_msgs cannot be imported ({NAV2_MSGS_ERROR}): compute_path_to_pose is '
@@ -275,6 +280,29 @@ class PlannerNode(Node):
         self._started = time.monotonic()
         self._worker = threading.Thread(target=self._run, name='planner', daemon=True)
         self._worker.start()
+
+    def activate(self):
+        """Publish a plan for the goal held (one that came while inactive was not)."""
+        with self._cond:
+            self._last_key = None
+            self._replan = self._replan or self._goal is not None
+            self._cond.notify()
+
+    def cleanup(self):
+        """Stop the worker (queued requests are answered 'shutting down')."""
+        if self.compute_path_server is not None:
+            self.compute_path_server.destroy()
+            self.compute_path_server = None
+        if self._worker is None:
+            return  # configure failed before the worker
+        if self._grace is not None:
+            self._grace.cancel()
+        with self._cond:
+            self._stop = True
+            self._cond.notify()
+        if self._worker.is_alive() and threading.current_thread() is not self._worker:
+            self._worker.join(timeout=5.0)
+        self._worker = None
 
     def _drop(self, topic: str, reason: str):
         """Count a message dropped at the boundary; one throttled line per topic and cause."""
@@ -349,6 +377,13 @@ class PlannerNode(Node):
         block on it in a callback. ``timeout`` [s]: answer 'timeout' if still queued then;
         ``source`` names the caller in log lines.
         """
+        if not self.is_active:  # configured but not active: no plans served
+            request = PlanRequest(goal=(), source=source)
+            request.future.set_result(PlanOutcome(self._path(()), code='unknown',
+                                                  error='planner_node is not active'))
+            self.get_logger().warning(f'{source}: planner_node is not active; answering an '
+                                      'empty plan')
+            return request.future
         frame = self.params['frame_id']
         error, what = None, 'tolerance'
         for what, msg in (('goal', goal), ('start', start)):
@@ -524,8 +559,8 @@ class PlannerNode(Node):
         """Answer clear_goal calls: the goal is gone (taken in the callback); empty plan."""
         self._goal_waiting = False
         try:
-            self._publish(np.zeros((0, 2)), None, force=True)
-            message = 'empty plan published'
+            published = self._publish(np.zeros((0, 2)), None, force=True)
+            message = 'empty plan published' if published else 'inactive: nothing published'
         except Exception as exc:  # the worker must survive anything
             message = f'publishing the empty plan failed: {type(exc).__name__}: {exc}'
             self.get_logger().error(message)
@@ -681,6 +716,8 @@ class PlannerNode(Node):
         A new goal always gets an answer (``force``); a replan that changes nothing does
         not repeat itself.
         """
+        if not self.is_active:
+            return False  # activate publishes the current goal's plan
         frame = self.params['frame_id']
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         key = (frame, pts.tobytes(), None if final_yaw is None else float(final_yaw))
@@ -691,18 +728,6 @@ class PlannerNode(Node):
         self.last_plan = plan
         self.plans_published += 1
         return True
-
-    def destroy_node(self):
-        if self.compute_path_server is not None:
-            self.compute_path_server.destroy()
-        if self._grace is not None:
-            self._grace.cancel()
-        with self._cond:
-            self._stop = True
-            self._cond.notify()
-        if self._worker.is_alive() and threading.current_thread() is not self._worker:
-            self._worker.join(timeout=5.0)
-        return super().destroy_node()
 
 
 def main(args=None):

@@ -28,7 +28,6 @@ import numpy as np
 from geometry_msgs.msg import Pose, PoseArray, PoseWithCovarianceStamped, TransformStamped, Twist
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
 from rosgraph_msgs.msg import Clock
@@ -39,6 +38,7 @@ from std_srvs.srv import Empty
 from mdp_planner.core.occupancy import MapLoadError, OccupancyGrid
 from mdp_planner.package_paths import DEFAULT_START_POSE
 from mdp_planner.nodes.conversions import msg_to_grid, pose_xy_yaw, yaw_to_quaternion
+from mdp_planner.nodes.lifecycle import ManagedNode
 from mdp_planner.nodes.localization import compose, inverse
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
@@ -107,29 +107,20 @@ class DriftingOdometry:
         return v * (1.0 + self.k_linear), omega * (1.0 + self.k_angular)
 
 
-class SimNode(Node):
+class SimNode(ManagedNode):
     """Run the World, take velocity commands, publish odometry, scans, clock and contacts."""
 
     def __init__(self, **kwargs):
         super().__init__('sim_node', **kwargs)
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._world = None
-        self._grid = None
-        self._rebuild = False  # the world must be rebuilt (map or world parameter changed)
-        self._reset_pending = False
-        self._blocker_poses = []
-        self._blockers_dirty = False
-        self._walker_specs = []  # flat [x0, y0, x1, y1, speed, ...]: parameter or topic
-        self._walkers_dirty = False
-        self._cmd = (0.0, 0.0)
-        self._cmd_ns = None  # sim time of the last good command
         # Wakes a step held for a fresh command (max_command_age): a command, a reset, a
         # world rebuild or shutdown.
         self._wake = threading.Condition(self._lock)
-        self._gave_up_ns = None  # the command the loop stopped waiting to be replaced
-        self._sim_ns = 0
-        self._collision_base = 0  # contacts of the worlds before the current one
+        self._stop = threading.Event()
+        self._running = threading.Event()  # set while active: the physics thread steps
+        self._world = None
+        self._thread = None
+        self._sim_ns = 0  # sim time runs on across a cleanup: no clock goes back
         self.params = ParameterSet(self, [
             Param('yaml_filename', '', 'Nav2 map_server YAML of the world; empty = take the '
                   '"map" topic', check=self._check_map),
@@ -200,12 +191,30 @@ class SimNode(Node):
                   low=0, high=2**31 - 1),
             Param('engine', 'planar', 'Geometry engine: exact numpy (planar) or pybullet',
                   choices=('planar', 'bullet')),
-        ], on_change=self._on_params_changed,
+        ], on_change=self.when_configured(self._on_params_changed),
             cross_check=lambda v: None if v['range_min'] < v['range_max']
             else 'range_min must be below range_max')
-        self.odom_pub = self.create_publisher(Odometry, 'odom', RELIABLE)
+        self.autostart()
+
+    def configure(self):
+        """Load the map file, make the topics and start the (paused) physics thread."""
+        self.params.validate(['yaml_filename'])  # deferred while unconfigured
+        self._grid = None
+        self._rebuild = False  # the world must be rebuilt (map or world parameter changed)
+        self._pending_grid = None
+        self._reset_pending = False
+        self._blocker_poses = []
+        self._blockers_dirty = False
+        self._walker_specs = list(self.params['walkers'])  # [x0, y0, x1, y1, speed, ...]
+        self._walkers_dirty = False
+        self._cmd = (0.0, 0.0)
+        self._cmd_ns = None  # sim time of the last good command
+        self._gave_up_ns = None  # the command the loop stopped waiting to be replaced
+        self._collision_base = 0  # contacts of the worlds before the current one
+        self.odom_pub = self.create_lifecycle_publisher(Odometry, 'odom', RELIABLE)
         # amcl_pose as AMCL publishes it: reliable, latched, one deep.
-        self.pose_pub = self.create_publisher(PoseWithCovarianceStamped, 'amcl_pose', LATCHED)
+        self.pose_pub = self.create_lifecycle_publisher(PoseWithCovarianceStamped, 'amcl_pose',
+                                                        LATCHED)
         self._odometry = self._make_odometry((0.0, 0.0, 0.0))
         self._fix_now = False  # publish amcl_pose and map -> odom at the next odom tick
         self.tf_pub = self.tf_static_pub = None
@@ -215,29 +224,54 @@ class SimNode(Node):
                                     'ROS 2 distro)')
         elif self.params['publish_tf']:
             # Absolute, as tf2 listens (Nav2's multi-robot launch remaps /tf:=tf per robot).
-            self.tf_pub = self.create_publisher(TFMessage, '/tf', TF_QOS)
-            self.tf_static_pub = self.create_publisher(TFMessage, '/tf_static', TF_STATIC_QOS)
-            self._publish_static_tf()
-        self.scan_pub = self.create_publisher(LaserScan, 'scan', SENSOR)
+            self.tf_pub = self.create_lifecycle_publisher(TFMessage, '/tf', TF_QOS)
+            self.tf_static_pub = self.create_lifecycle_publisher(TFMessage, '/tf_static',
+                                                                 TF_STATIC_QOS)
+        self.scan_pub = self.create_lifecycle_publisher(LaserScan, 'scan', SENSOR)
         # Absolute: every use_sim_time node listens on /clock, whatever its namespace.
-        self.clock_pub = self.create_publisher(Clock, '/clock', RELIABLE)
-        self.collisions_pub = self.create_publisher(UInt32, 'collisions', RELIABLE)
-        self.walker_pub = self.create_publisher(PoseArray, 'walker_poses', RELIABLE)
+        self.clock_pub = self.create_lifecycle_publisher(Clock, '/clock', RELIABLE)
+        self.collisions_pub = self.create_lifecycle_publisher(UInt32, 'collisions', RELIABLE)
+        self.walker_pub = self.create_lifecycle_publisher(PoseArray, 'walker_poses', RELIABLE)
         self.create_subscription(Twist, 'cmd_vel', self.cmd_callback, RELIABLE)
         self.create_subscription(PoseArray, 'blockers', self.blockers_callback, RELIABLE)
         self.create_subscription(Float64MultiArray, 'walkers', self.walkers_callback, RELIABLE)
-        self._walker_specs = list(self.params['walkers'])
         self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
         self.create_service(Empty, 'reset', self.reset_callback)
-        self._pending_grid = None
         self._load_yaml()
+        self._stop.clear()
         self._thread = threading.Thread(target=self._run, name='sim', daemon=True)
         self._thread.start()
 
+    def activate(self):
+        """Publish /tf_static and the pose fix, then step (time runs from here)."""
+        if self.tf_static_pub is not None:
+            self._publish_static_tf()
+        with self._lock:
+            self._fix_now = True
+        self._running.set()
+
+    def deactivate(self):
+        """Pause: the physics thread stops stepping, sim time (and /clock) stands still."""
+        self._running.clear()
+
+    def cleanup(self):
+        """Stop the physics thread and close the world."""
+        self._running.clear()
+        self._stop.set()
+        with self._wake:
+            self._wake.notify_all()
+        if self._thread is not None and self._thread.is_alive():
+            self._thread.join(timeout=5.0)
+        self._thread = None
+        with self._lock:
+            if self._world is not None:
+                self._world.close()
+            self._world = None
+
     # ------------------------------------------------------------------ parameters
     def _check_map(self, path: str):
-        if not path.strip():
-            return None
+        if not path.strip() or self.lifecycle_state == 'unconfigured':
+            return None  # configure checks it
         try:
             self._checked = (path, OccupancyGrid.from_yaml(path))
         except (MapLoadError, OSError) as exc:
@@ -434,7 +468,7 @@ class SimNode(Node):
             except Exception as exc:  # noqa: BLE001 - the loop must survive anything
                 self.get_logger().error(f'simulation setup failed: {exc}')
                 world = None
-            if world is None:
+            if world is None or not self._running.is_set():  # no map yet, or inactive
                 self._stop.wait(0.05)
                 anchor = None
                 continue
@@ -594,17 +628,6 @@ class SimNode(Node):
     def world(self):
         """The current World (None before a map); do not step it from outside."""
         return self._world
-
-    def destroy_node(self):
-        self._stop.set()
-        with self._wake:
-            self._wake.notify_all()
-        if self._thread.is_alive():
-            self._thread.join(timeout=5.0)
-        with self._lock:
-            if self._world is not None:
-                self._world.close()
-        return super().destroy_node()
 
 
 def _set_pose(pose: Pose, xyyaw):
