@@ -4,6 +4,10 @@
   of the ``stack`` bringup (all nodes in one process, sim time). Success rate, collisions,
   and the drive time (sim seconds from sending the goal to resting at it, planning
   included) over (first plan length / max speed 0.22 m/s).
+- Configurations: every combination of ``--controller``, ``--engine``, ``--solver`` and
+  ``--walkers`` asked for drives the same seeded pairs (and the same walkers), so their
+  figures compare like for like. Walkers pace back and forth across the straight
+  start-goal line near its middle third, at a person's speed.
 - Footprint: resident memory of all five nodes on the warehouse map, in one process and
   one process per node (sum of VmRSS).
 - Startup: wall time from starting the stack to the first ``plan`` on warehouse.
@@ -12,6 +16,7 @@ Prints a table and writes benchmarks/results/stack.json (stack_quick.json with -
 """
 
 import argparse
+import itertools
 import json
 import os
 import signal
@@ -31,27 +36,81 @@ sys.path.insert(0, str(ROOT))
 from mdp_planner.core.maps import rooms_and_doors  # noqa: E402
 from mdp_planner.core.occupancy import OccupancyGrid  # noqa: E402
 from mdp_planner.core.polyline import path_length  # noqa: E402
+from mdp_planner.sim.walkers import WALKER_RADIUS  # noqa: E402
 from mdp_planner.tools.record import RunRecord  # noqa: E402
 from mdp_planner.tools.scenarios import sample_start_goal  # noqa: E402
 
 MAX_SPEED = 0.22  # [m/s] TurtleBot3 Burger
 STACK = [sys.executable, '-m', 'mdp_planner.bringup', '--quiet']
+#: configuration axis -> (node, parameter it sets, choices; the first is the stack default)
+AXES = {'controller': ('controller_node', 'controller_type', ('pure_pursuit', 'td3')),
+        'engine': ('sim_node', 'engine', ('planar', 'bullet')),
+        'solver': ('decision_node', 'solver',
+                   ('value_iteration', 'policy_iteration', 'q_learning'))}
+MAX_WALKERS = 3
+WALKER_SPEED = (0.5, 1.0)  # [m/s] a person's walk
+WALKER_HALF_LENGTH = (0.6, 1.5)  # [m] each side of the start-goal line
+WALKER_SKEW = np.radians(30.0)  # [rad] largest angle between a walk and the line's normal
+WALKER_END_CLEARANCE = 0.5  # [m] a walk keeps this far from the robot's start and goal
+MAP_NAMES = ('tb3_sandbox', 'depot', 'warehouse', 'office')
 
 
-def drive(map_path, start, goal, workdir, timeout):
-    """One stack run; return the record (or None if it wrote none)."""
+def drive(map_path, start, goal, workdir, timeout, extra=()):
+    """One stack run (``extra``: more stack options); return the record (or None)."""
     rec = Path(workdir) / 'run.json'
     if rec.exists():
         rec.unlink()
     cmd = STACK + ['--map', str(map_path), '--start', *map(str, start), '--goal',
-                   *map(str, goal), '--timeout', str(timeout), '--record', str(rec)]
+                   *map(str, goal), '--timeout', str(timeout), '--record', str(rec),
+                   *extra]
     subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                    timeout=timeout + 60)
     return RunRecord.load(str(rec)) if rec.exists() else None
 
 
-def rss_of_tree(pid):
-    """Sum of VmRSS [MB] of ``pid`` and all its descendants."""
+def segment_point_distance(a, b, p) -> float:
+    """Distance [m] from point ``p`` to the segment ``a`` - ``b`` (2-D)."""
+    a, b, p = (np.asarray(v, np.float64)[:2] for v in (a, b, p))
+    d = b - a
+    t = np.clip(np.dot(p - a, d) / max(np.dot(d, d), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(a + t * d - p))
+
+
+def walkers_across(free_grid, start, goal, n, rng, tries=500) -> list:
+    """Up to ``n`` walkers ``[x0, y0, x1, y1, speed]`` [m, m/s] crossing the start-goal line.
+
+    Each walk crosses the straight line from ``start`` to ``goal`` at a point of its middle
+    third, within ``WALKER_SKEW`` of square to it, ``WALKER_HALF_LENGTH`` to either side,
+    at ``WALKER_SPEED``, starting from either end. Walkers go through walls, so the whole
+    walk must be free in ``free_grid`` (the map inflated by the walker's radius), and it
+    keeps ``WALKER_END_CLEARANCE`` (plus the radii) off the robot's start and goal. Where a
+    wall stands across the middle third, the second half of the ``tries`` draws may cross
+    anywhere on the line; a walker that finds no walk even so is left out. The i-th walker
+    depends only on ``rng``'s state, so n = 1 and n = 2 share the first.
+    """
+    s, g = np.asarray(start, np.float64)[:2], np.asarray(goal, np.float64)[:2]
+    heading = np.arctan2(*(g - s)[::-1])
+    keep_off = WALKER_END_CLEARANCE + WALKER_RADIUS + 0.105  # body radius of the robot
+    out = []
+    for _ in range(n):
+        for k in range(tries):
+            cross = s + rng.uniform(*((1 / 3, 2 / 3) if k < tries // 2 else (0, 1))) * (g - s)
+            angle = heading + np.pi / 2 + rng.uniform(-WALKER_SKEW, WALKER_SKEW)
+            half = rng.uniform(*WALKER_HALF_LENGTH)
+            speed = rng.uniform(*WALKER_SPEED)
+            ends = cross + np.outer([1.0, -1.0], half * np.array([np.cos(angle),
+                                                                  np.sin(angle)]))
+            if rng.random() < 0.5:
+                ends = ends[::-1]
+            if (free_grid.segments_free(ends[:1], ends[1:])[0]
+                    and min(segment_point_distance(*ends, p) for p in (s, g)) > keep_off):
+                out.append([*np.round(ends.ravel(), 3).tolist(), round(float(speed), 2)])
+                break
+    return out
+
+
+def descendants(pid) -> list:
+    """Pids of the process ``pid`` and of every process below it now, from /proc."""
     children = {}
     for entry in Path('/proc').iterdir():
         if entry.name.isdigit():
@@ -60,10 +119,18 @@ def rss_of_tree(pid):
             except (OSError, IndexError, ValueError):
                 continue
             children.setdefault(ppid, []).append(int(entry.name))
-    total, todo = 0.0, [pid]
+    out, todo = [], [pid]
     while todo:
         p = todo.pop()
+        out.append(p)
         todo += children.get(p, [])
+    return out
+
+
+def rss_of_tree(pid):
+    """Sum of VmRSS [MB] of ``pid`` and all its descendants."""
+    total = 0.0
+    for p in descendants(pid):
         try:
             for line in Path(f'/proc/{p}/status').read_text().splitlines():
                 if line.startswith('VmRSS:'):
@@ -71,6 +138,17 @@ def rss_of_tree(pid):
         except OSError:
             pass
     return total
+
+
+def stop(proc) -> None:
+    """Ctrl-C the stack started as ``proc`` (it stops its node processes); wait for it."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGINT)
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
 
 
 def footprint(map_path, processes, settle=25.0):
@@ -84,8 +162,7 @@ def footprint(map_path, processes, settle=25.0):
     while time.monotonic() - t0 < settle and proc.poll() is None:
         peak = max(peak, rss_of_tree(proc.pid))
         time.sleep(0.5)
-    os.killpg(proc.pid, signal.SIGINT)
-    proc.wait(timeout=30)
+    stop(proc)
     return peak
 
 
@@ -110,33 +187,65 @@ def startup_to_first_plan(map_path, start, goal):
         if any(n > 0 for n in got):
             latency = time.monotonic() - t0
             break
-    os.killpg(proc.pid, signal.SIGINT)
-    proc.wait(timeout=30)
+    stop(proc)
     node.destroy_node()
     rclpy.shutdown()
     return latency
 
 
+def config_label(config) -> str:
+    """``pure_pursuit / planar / value_iteration / 0 walkers`` for a row's configuration.
+
+    Rows from before the configuration axes existed ran the stack defaults.
+    """
+    config = config or {}
+    names = [config.get(axis, choices[0]) for axis, (_, _, choices) in AXES.items()]
+    return ' / '.join(names + [f"{config.get('walkers', 0)} walkers"])
+
+
+def stack_options(config, walkers) -> list:
+    """The ``stack`` options that run ``config`` with the walkers ``walkers`` (rows of 5)."""
+    out = []
+    for axis, (node, param, _) in AXES.items():
+        out += ['-p', f'{node}:{param}:={config[axis]}']
+    for walker in walkers:
+        out += ['--walker', *map(str, walker)]
+    return out
+
+
+def summary_row(label, rows) -> str:
+    """One table row: drives, success, collisions, time ratios, median wall time."""
+    return (f"| {label} | {len(rows)} | {np.mean([r['success'] for r in rows]):.0%} | "
+            f"{sum(max(r['collisions'], 0) for r in rows)} | {ratios(rows)} | "
+            f"{np.nanmedian([r['wall_s'] for r in rows]):.1f} |")
+
+
 def table(results) -> str:
-    """Markdown tables of a results dict: drives per map, then footprint and startup."""
-    lines = ['| map | drives | success | collisions | drive time / (plan length / v_max): '
-             'median, mean, p90, share <= 1.4 | wall s per drive (median) |',
-             '|---|---|---|---|---|---|']
-    all_rows = []
+    """Markdown tables of a results dict: per configuration, per configuration and map, etc.
+
+    The footprint and startup table follows when they were measured.
+    """
+    head = ('drives | success | collisions | drive time / (plan length / v_max): '
+            'median, mean, p90, share <= 1.4 | wall s per drive (median) |')
+    by_config = {}
     for name, rows in results['drives'].items():
-        all_rows += rows
-        lines.append(f"| {name} | {len(rows)} | {np.mean([r['success'] for r in rows]):.0%} | "
-                     f"{sum(max(r['collisions'], 0) for r in rows)} | {ratios(rows)} | "
-                     f"{np.median([r['wall_s'] for r in rows]):.1f} |")
-    lines.append(f"| all | {len(all_rows)} | "
-                 f"{np.mean([r['success'] for r in all_rows]):.1%} | "
-                 f"{sum(max(r['collisions'], 0) for r in all_rows)} | {ratios(all_rows)} | |")
-    fp = results['footprint_mb']
-    lines += ['', '| whole stack on warehouse | value |', '|---|---|',
-              f"| resident memory, one process | {fp['one process']:.0f} MB |",
-              f"| resident memory, one process per node (sum) | "
-              f"{fp['one process per node']:.0f} MB |",
-              f"| startup to first plan (wall) | {results['startup_to_first_plan_s']:.2f} s |"]
+        for row in rows:
+            by_config.setdefault(config_label(row.get('config')), {}) \
+                .setdefault(name, []).append(row)
+    lines = ['| configuration (controller / engine / solver / walkers) | ' + head,
+             '|---|---|---|---|---|---|']
+    for label, maps in by_config.items():
+        lines.append(summary_row(label, sum(maps.values(), [])))
+    lines += ['', '| configuration | map | ' + head, '|---|---|---|---|---|---|---|']
+    for label, maps in by_config.items():
+        lines += [summary_row(f'{label} | {name}', rows) for name, rows in maps.items()]
+    fp = results.get('footprint_mb')
+    if fp:
+        lines += ['', '| whole stack on warehouse (stack defaults) | value |', '|---|---|',
+                  f"| resident memory, one process | {fp['one process']:.0f} MB |",
+                  f"| resident memory, one process per node (sum) | "
+                  f"{fp['one process per node']:.0f} MB |",
+                  f"| startup to first plan (wall) | {results['startup_to_first_plan_s']:.2f} s |"]
     return '\n'.join(lines)
 
 
@@ -149,12 +258,57 @@ def ratios(rows) -> str:
             f'{np.mean(r <= 1.4):.0%}')
 
 
+def choice_list(values, choices, name) -> list:
+    """``['a,b', 'c']`` -> ``['a', 'b', 'c']`` (order kept, repeats dropped); exit if unknown."""
+    out = []
+    for item in ','.join(values).split(','):
+        item = item.strip()
+        if item not in choices:
+            raise SystemExit(f'--{name} {item!r}: choose from {", ".join(map(str, choices))}')
+        if item not in out:
+            out.append(item)
+    return out
+
+
+def bench_maps(names, workdir, seed) -> dict:
+    """{table name: map YAML} of the benchmark maps named (``MAP_NAMES``), in that order."""
+    paths = {'tb3_sandbox': MAPS / 'tb3_sandbox.yaml', 'depot': MAPS / 'depot.yaml',
+             'warehouse': MAPS / 'warehouse.yaml'}
+    out = {}
+    for name in MAP_NAMES:
+        if name not in names:
+            continue
+        if name == 'office':
+            office = rooms_and_doors(rows=3, cols=3, seed=seed)
+            out['office (3x3 rooms)'] = Path(office.to_yaml(f'{workdir}/office.yaml'))
+        else:
+            out[name] = paths[name]
+    return out
+
+
+def bench_environment() -> None:
+    """A ROS domain of the benchmark's own (unless one is set) on this host only."""
+    os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+
 def main():
     """Run the benchmark and print its table."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--quick', action='store_true', help='3 drives per map')
     p.add_argument('--pairs', type=int, default=None, help='drives per map (default 25)')
     p.add_argument('--seed', type=int, default=0)
+    for axis, (node, param, choices) in AXES.items():
+        p.add_argument(f'--{axis}', action='append', default=[], metavar='NAME[,NAME]',
+                       help=f'{node} {param}: {", ".join(choices)} (repeatable; default '
+                       f'{choices[0]})')
+    p.add_argument('--walkers', action='append', default=[], metavar='N[,N]',
+                   help=f'walkers per drive, 0..{MAX_WALKERS}, crossing the start-goal line '
+                   '(repeatable; default 0)')
+    p.add_argument('--maps', action='append', default=[], metavar='NAME[,NAME]',
+                   help=f'only these maps: {", ".join(MAP_NAMES)} (default all)')
+    p.add_argument('--no-footprint', action='store_true',
+                   help='drives only: no memory footprint, no startup latency')
     p.add_argument('--report', action='store_true',
                    help='print the table of the saved results (no drives)')
     args = p.parse_args()
@@ -163,48 +317,68 @@ def main():
         print(table(json.loads(out.read_text())))
         return
     pairs = args.pairs or (3 if args.quick else 25)
-    os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    axes = {axis: choice_list(getattr(args, axis) or [choices[0]], choices, axis)
+            for axis, (_, _, choices) in AXES.items()}
+    walker_counts = [int(n) for n in choice_list(
+        args.walkers or ['0'], [str(n) for n in range(MAX_WALKERS + 1)], 'walkers')]
+    configs = [dict(zip(axes, combo), walkers=n)
+               for combo in itertools.product(*axes.values()) for n in walker_counts]
+    map_names = choice_list(args.maps or list(MAP_NAMES), MAP_NAMES, 'maps')
+    bench_environment()
     work = tempfile.mkdtemp(prefix='stack_bench_')
-    office = rooms_and_doors(rows=3, cols=3, seed=args.seed).to_yaml(f'{work}/office.yaml')
-    maps = {'tb3_sandbox': MAPS / 'tb3_sandbox.yaml', 'depot': MAPS / 'depot.yaml',
-            'warehouse': MAPS / 'warehouse.yaml', 'office (3x3 rooms)': Path(office)}
-    results = {'drives': {}, 'config': {'pairs_per_map': pairs, 'seed': args.seed}}
-    bar = tqdm(total=pairs * len(maps), desc='drives', file=sys.stderr)
+    maps = bench_maps(map_names, work, args.seed)
+    results = {'drives': {}, 'config': {'pairs_per_map': pairs, 'seed': args.seed,
+                                        **axes, 'walkers': walker_counts, 'maps': map_names}}
+    bar = tqdm(total=pairs * len(maps) * len(configs), desc='drives', file=sys.stderr)
     for name, path in maps.items():
         grid = OccupancyGrid.from_yaml(str(path))
+        walk_grid = grid.inflate(WALKER_RADIUS)
         scen = sample_start_goal(grid, pairs, seed=args.seed, min_distance=2.0,
                                  max_distance=6.0)
         rows = []
-        for start, goal in scen:
-            rec = drive(path, start, goal, work, timeout=90)
-            ok = bool(rec and rec.success)
-            plan_len = path_length(rec.plans[0]['points']) if rec and rec.plans else 0.0
-            ratio = rec.drive_time() / (plan_len / MAX_SPEED) \
-                if ok and plan_len > 0 and rec.drive_time() is not None else float('nan')
-            rows.append({'start': start.tolist(), 'goal': goal.tolist(), 'success': ok,
-                         'collisions': rec.collisions if rec else -1, 'time_ratio': ratio,
-                         'drive_s': rec.drive_time() if rec else None, 'plan_m': plan_len,
-                         'wall_s': rec.wall_time if rec else float('nan')})
-            if rec and (not ok or rec.collisions):
-                # Keep what went wrong, to look at: `render <record> -o drive.png`.
-                keep = out.parent / 'stack_failures'
-                keep.mkdir(parents=True, exist_ok=True)
-                rec.save(str(keep / f"{name.split()[0]}_{len(rows) - 1}.json"))
-            bar.update(1)
-            bar.set_postfix(success=sum(r['success'] for r in rows))
+        for pair, (start, goal) in enumerate(scen):
+            # Seeded by map and pair alone: every configuration meets the same walkers.
+            rng = np.random.default_rng([args.seed, MAP_NAMES.index(name.split()[0]), pair])
+            walkers = walkers_across(walk_grid, start, goal, max(walker_counts), rng)
+            # The configurations of one pair run back to back: the same machine load.
+            for config in configs:
+                placed = walkers[:config['walkers']]
+                rec = drive(path, start, goal, work, timeout=90,
+                            extra=stack_options(config, placed))
+                rows.append(drive_row(rec, start, goal, config, placed))
+                if rec and (not rows[-1]['success'] or rec.collisions):
+                    # Keep what went wrong, to look at: `render <record> -o drive.png`.
+                    keep = out.parent / 'stack_failures'
+                    keep.mkdir(parents=True, exist_ok=True)
+                    slug = config_label(config).replace(' / ', '_').replace(' ', '')
+                    rec.save(str(keep / f"{name.split()[0]}_{pair}_{slug}.json"))
+                bar.update(1)
+                bar.set_postfix(success=sum(r['success'] for r in rows))
         results['drives'][name] = rows
     bar.close()
-    wh = MAPS / 'warehouse.yaml'
-    results['footprint_mb'] = {'one process': footprint(wh, False),
-                               'one process per node': footprint(wh, True)}
-    wgrid = OccupancyGrid.from_yaml(str(wh))
-    s, g = sample_start_goal(wgrid, 1, seed=args.seed, min_distance=5, max_distance=15)[0]
-    results['startup_to_first_plan_s'] = startup_to_first_plan(wh, s, g)
+    if not args.no_footprint:
+        wh = MAPS / 'warehouse.yaml'
+        results['footprint_mb'] = {'one process': footprint(wh, False),
+                                   'one process per node': footprint(wh, True)}
+        wgrid = OccupancyGrid.from_yaml(str(wh))
+        s, g = sample_start_goal(wgrid, 1, seed=args.seed, min_distance=5, max_distance=15)[0]
+        results['startup_to_first_plan_s'] = startup_to_first_plan(wh, s, g)
 
     print(table(results))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=1))
+
+
+def drive_row(rec, start, goal, config, walkers) -> dict:
+    """The results row of one drive (``rec``: its record, or None if it wrote none)."""
+    ok = bool(rec and rec.success)
+    plan_len = path_length(rec.plans[0]['points']) if rec and rec.plans else 0.0
+    ratio = rec.drive_time() / (plan_len / MAX_SPEED) \
+        if ok and plan_len > 0 and rec.drive_time() is not None else float('nan')
+    return {'start': start.tolist(), 'goal': goal.tolist(), 'config': dict(config),
+            'walkers': walkers, 'success': ok, 'collisions': rec.collisions if rec else -1,
+            'time_ratio': ratio, 'drive_s': rec.drive_time() if rec else None,
+            'plan_m': plan_len, 'wall_s': rec.wall_time if rec else float('nan')}
 
 
 if __name__ == '__main__':
