@@ -7,7 +7,8 @@
 - Configurations: every combination of ``--controller``, ``--engine``, ``--solver`` and
   ``--walkers`` asked for drives the same seeded pairs (and the same walkers), so their
   figures compare like for like. Walkers pace back and forth across the straight
-  start-goal line near its middle third, at a person's speed.
+  start-goal line near its middle third, at a person's speed; where the map leaves no
+  room, fewer are placed (the table gives the mean placed).
 - Footprint: resident memory of all five nodes on the warehouse map, in one process and
   one process per node (sum of VmRSS).
 - Startup: wall time from starting the stack to the first ``plan`` on warehouse.
@@ -51,7 +52,8 @@ MAX_WALKERS = 3
 WALKER_SPEED = (0.5, 1.0)  # [m/s] a person's walk
 WALKER_HALF_LENGTH = (0.6, 1.5)  # [m] each side of the start-goal line
 WALKER_SKEW = np.radians(30.0)  # [rad] largest angle between a walk and the line's normal
-WALKER_END_CLEARANCE = 0.5  # [m] a walk keeps this far from the robot's start and goal
+WALKER_END_CLEARANCE = 0.3  # [m] a walk keeps this far from the robot's start and goal
+WALKER_SPACING = 0.6  # [m] between two walks' crossings of the line: no wall of people
 MAP_NAMES = ('tb3_sandbox', 'depot', 'warehouse', 'office')
 
 
@@ -68,12 +70,12 @@ def drive(map_path, start, goal, workdir, timeout, extra=()):
     return RunRecord.load(str(rec)) if rec.exists() else None
 
 
-def segment_point_distance(a, b, p) -> float:
-    """Distance [m] from point ``p`` to the segment ``a`` - ``b`` (2-D)."""
-    a, b, p = (np.asarray(v, np.float64)[:2] for v in (a, b, p))
-    d = b - a
-    t = np.clip(np.dot(p - a, d) / max(np.dot(d, d), 1e-12), 0.0, 1.0)
-    return float(np.linalg.norm(a + t * d - p))
+def segment_point_distance(a, b, p) -> np.ndarray:
+    """Distance [m] from point ``p`` (2,) to each segment ``a[i]`` - ``b[i]`` ((N, 2) each)."""
+    a, b = np.atleast_2d(a)[:, :2], np.atleast_2d(b)[:, :2]
+    d, w = b - a, np.asarray(p, np.float64)[:2] - a
+    t = np.clip((w * d).sum(axis=1) / np.maximum((d * d).sum(axis=1), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(w - t[:, None] * d, axis=1)
 
 
 def walkers_across(free_grid, start, goal, n, rng, tries=500) -> list:
@@ -83,29 +85,36 @@ def walkers_across(free_grid, start, goal, n, rng, tries=500) -> list:
     third, within ``WALKER_SKEW`` of square to it, ``WALKER_HALF_LENGTH`` to either side,
     at ``WALKER_SPEED``, starting from either end. Walkers go through walls, so the whole
     walk must be free in ``free_grid`` (the map inflated by the walker's radius), and it
-    keeps ``WALKER_END_CLEARANCE`` (plus the radii) off the robot's start and goal. Where a
-    wall stands across the middle third, the second half of the ``tries`` draws may cross
-    anywhere on the line; a walker that finds no walk even so is left out. The i-th walker
-    depends only on ``rng``'s state, so n = 1 and n = 2 share the first.
+    keeps ``WALKER_END_CLEARANCE`` (plus the radii) off the robot's start and goal and
+    crosses ``WALKER_SPACING`` from the others' crossings. Where a wall (or another walk)
+    takes the middle third, the second half of the ``tries`` draws may cross anywhere on
+    the line; a walker that finds no walk even so is left out. The i-th walker depends
+    only on ``rng``'s state, so n = 1 and n = 2 share the first.
     """
     s, g = np.asarray(start, np.float64)[:2], np.asarray(goal, np.float64)[:2]
     heading = np.arctan2(*(g - s)[::-1])
     keep_off = WALKER_END_CLEARANCE + WALKER_RADIUS + 0.105  # body radius of the robot
-    out = []
+    out, crossings = [], []
     for _ in range(n):
-        for k in range(tries):
-            cross = s + rng.uniform(*((1 / 3, 2 / 3) if k < tries // 2 else (0, 1))) * (g - s)
-            angle = heading + np.pi / 2 + rng.uniform(-WALKER_SKEW, WALKER_SKEW)
-            half = rng.uniform(*WALKER_HALF_LENGTH)
-            speed = rng.uniform(*WALKER_SPEED)
-            ends = cross + np.outer([1.0, -1.0], half * np.array([np.cos(angle),
-                                                                  np.sin(angle)]))
-            if rng.random() < 0.5:
-                ends = ends[::-1]
-            if (free_grid.segments_free(ends[:1], ends[1:])[0]
-                    and min(segment_point_distance(*ends, p) for p in (s, g)) > keep_off):
-                out.append([*np.round(ends.ravel(), 3).tolist(), round(float(speed), 2)])
-                break
+        # All draws at once (the same number per walker, so the nesting holds): the first
+        # valid one wins.
+        share = np.where(np.arange(tries) < tries // 2, 1 / 3, 0.0)
+        cross = s + (share + rng.uniform(0, 1, tries) * (1 - 2 * share))[:, None] * (g - s)
+        angle = heading + np.pi / 2 + rng.uniform(-WALKER_SKEW, WALKER_SKEW, tries)
+        half = rng.uniform(*WALKER_HALF_LENGTH, tries)[:, None]
+        speed = rng.uniform(*WALKER_SPEED, tries)
+        sign = np.where(rng.random(tries) < 0.5, 1.0, -1.0)[:, None]
+        step = sign * half * np.column_stack([np.cos(angle), np.sin(angle)])
+        a, b = cross + step, cross - step
+        ok = (free_grid.segments_free(a, b)
+              & (np.minimum(segment_point_distance(a, b, s), segment_point_distance(a, b, g))
+                 > keep_off))
+        for c in crossings:
+            ok &= np.linalg.norm(cross - c, axis=1) >= WALKER_SPACING
+        if ok.any():
+            i = int(np.argmax(ok))
+            out.append([*np.round([*a[i], *b[i]], 3).tolist(), round(float(speed[i]), 2)])
+            crossings.append(cross[i])
     return out
 
 
@@ -214,10 +223,11 @@ def stack_options(config, walkers) -> list:
 
 
 def summary_row(label, rows) -> str:
-    """One table row: drives, success, collisions, time ratios, median wall time."""
+    """One table row: drives, success, collisions, time ratios, wall time, walkers placed."""
     return (f"| {label} | {len(rows)} | {np.mean([r['success'] for r in rows]):.0%} | "
             f"{sum(max(r['collisions'], 0) for r in rows)} | {ratios(rows)} | "
-            f"{np.nanmedian([r['wall_s'] for r in rows]):.1f} |")
+            f"{np.nanmedian([r['wall_s'] for r in rows]):.1f} | "
+            f"{np.mean([len(r.get('walkers', [])) for r in rows]):.1f} |")
 
 
 def table(results) -> str:
@@ -226,17 +236,18 @@ def table(results) -> str:
     The footprint and startup table follows when they were measured.
     """
     head = ('drives | success | collisions | drive time / (plan length / v_max): '
-            'median, mean, p90, share <= 1.4 | wall s per drive (median) |')
+            'median, mean, p90, share <= 1.4 | wall s per drive (median) | '
+            'walkers placed (mean) |')
     by_config = {}
     for name, rows in results['drives'].items():
         for row in rows:
             by_config.setdefault(config_label(row.get('config')), {}) \
                 .setdefault(name, []).append(row)
     lines = ['| configuration (controller / engine / solver / walkers) | ' + head,
-             '|---|---|---|---|---|---|']
+             '|---|---|---|---|---|---|---|']
     for label, maps in by_config.items():
         lines.append(summary_row(label, sum(maps.values(), [])))
-    lines += ['', '| configuration | map | ' + head, '|---|---|---|---|---|---|---|']
+    lines += ['', '| configuration | map | ' + head, '|---|---|---|---|---|---|---|---|']
     for label, maps in by_config.items():
         lines += [summary_row(f'{label} | {name}', rows) for name, rows in maps.items()]
     fp = results.get('footprint_mb')

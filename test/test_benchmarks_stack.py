@@ -36,17 +36,22 @@ def test_walkers_cross_the_middle_third_in_free_space():
     rng = np.random.default_rng(3)
     walkers = []
     for _ in range(20):
-        walkers += stack.walkers_across(grid, START, GOAL, 3, rng)
-    assert len(walkers) == 60
+        three = stack.walkers_across(grid, START, GOAL, 3, rng)
+        assert len(three) == 3
+        at = [crossing(START[:2], GOAL[:2], np.array(w[:2]), np.array(w[2:4]))[0]
+              for w in three]
+        # The middle third (1.94 m of a 5.83 m line) holds walks 0.6 m apart.
+        assert 1 / 3 <= at[0] <= 2 / 3
+        assert np.diff(np.sort(at)).min() * np.linalg.norm(GOAL[:2] - START[:2]) >= 0.6
+        walkers += three
     assert check_walkers(np.ravel(walkers).tolist()) is None
     for x0, y0, x1, y1, speed in walkers:
         a, b = np.array([x0, y0]), np.array([x1, y1])
-        hit = crossing(START[:2], GOAL[:2], a, b)
-        assert hit is not None and 1 / 3 <= hit[0] <= 2 / 3
+        assert crossing(START[:2], GOAL[:2], a, b) is not None
         assert 0.5 <= speed <= 1.0
         assert 1.2 - 1e-6 <= np.linalg.norm(b - a) <= 3.0 + 1e-6
         assert grid.segments_free(a[None], b[None])[0]
-        assert min(stack.segment_point_distance(a, b, p) for p in (START, GOAL)) > 0.5
+        assert min(stack.segment_point_distance(a, b, p)[0] for p in (START, GOAL)) > 0.65
 
 
 def test_walkers_are_seeded_and_nested():
@@ -60,7 +65,7 @@ def test_walkers_are_seeded_and_nested():
 def test_walkers_keep_out_of_walls():
     # A wall across the whole map over the line's middle third: the walks go round it.
     data = np.zeros((100, 100), np.int8)
-    data[:, 30:45] = 100
+    data[:, 35:42] = 100
     grid = open_grid(data).inflate(WALKER_RADIUS)
     walkers = stack.walkers_across(grid, START, GOAL, 3, np.random.default_rng(0), tries=100)
     assert len(walkers) == 3
