@@ -1,4 +1,4 @@
-"""The pure logic of benchmarks/stack.py (no ROS, no drives)."""
+"""The pure logic of benchmarks/stack.py and benchmarks/cpu.py (no ROS, no drives)."""
 
 import sys
 from pathlib import Path
@@ -10,6 +10,7 @@ from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.sim.walkers import WALKER_RADIUS, check_walkers
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'benchmarks'))
+import cpu  # noqa: E402
 import stack  # noqa: E402
 
 START, GOAL = np.array([1.0, 1.0, 0.3]), np.array([6.0, 4.0, -1.0])
@@ -91,3 +92,14 @@ def test_configuration_options():
     assert options == ['-p', 'controller_node:controller_type:=td3',
                        '-p', 'sim_node:engine:=bullet', '-p', 'decision_node:solver:=q_learning',
                        '--walker', '1', '2', '3', '4', '0.5']
+
+
+def test_cpu_shares_over_a_window():
+    sampler = cpu.Sampler(stack_pid=0)
+    sampler.samples = [(t, {'a': 0.1 * t, 'b': 0.02 * t}) for t in np.arange(0.0, 10.0, 0.5)]
+    shares = sampler.shares(2.2, 6.0)
+    assert shares['window_s'] == pytest.approx(3.5)   # samples 2.5 .. 6.0
+    assert shares['a'] == pytest.approx(10.0) and shares['b'] == pytest.approx(2.0)
+    with pytest.raises(RuntimeError):
+        sampler.shares(2.1, 2.4)
+    assert cpu.cpu_seconds(2 ** 22 + 7) is None   # above pid_max: no such process
