@@ -383,11 +383,17 @@ def test_a_plan_out_of_range_is_ignored_and_the_plan_kept():
         assert out.status['goal_node'] == 3 and out.route is None
 
 
-@pytest.mark.parametrize('edge, weight, lasting', [((1, 2), 5.0, False), ((1, 2), 5.0, True),
-                                                   ((2, 3), 20.0, False), ((2, 3), 2.0, True)])
-def test_q_learning_picks_the_route_value_iteration_picks(edge, weight, lasting):
+DETOUR_NODES, PLAN_NODES = [0, 4, 5, 3], [0, 1, 2, 3]
+
+
+@pytest.mark.parametrize('edge, weight, lasting, warm', [
+    ((1, 2), 5.0, False, DETOUR_NODES), ((1, 2), 5.0, True, DETOUR_NODES),
+    ((2, 3), 20.0, False, DETOUR_NODES), ((2, 3), 2.0, True, PLAN_NODES)])
+def test_q_learning_picks_the_route_value_iteration_picks(edge, weight, lasting, warm):
     # An edge doubted one or two hops ahead: from node 0 the detour 0-4-5-3 is the better
-    # way, which the warm start (the prior's values, no evidence) does not know.
+    # way. The warm start, the retry model's values on these beliefs, knows it unless a
+    # failure lasts: 2-3 lasting sends a robot that fails there round from node 2, which
+    # the retry model (try again at once, 10 s) underrates; learning finds the detour.
     def decide(**settings):
         d = Decider(DeciderSettings(**settings))
         d.step(0.0, roadmap=(NODES, EDGES), plan=PLAN, pose=START)
@@ -399,12 +405,13 @@ def test_q_learning_picks_the_route_value_iteration_picks(edge, weight, lasting)
 
     _, vi = decide()
     d, ql = decide(solver='q_learning')
-    assert vi['route_nodes'] == [0, 4, 5, 3] and ql['route_nodes'] == vi['route_nodes']
+    assert vi['route_nodes'] == DETOUR_NODES and ql['route_nodes'] == vi['route_nodes']
     assert ql['expected_time_to_goal'] == pytest.approx(vi['expected_time_to_goal'], rel=1e-9)
     assert ql['solver'] == 'q_learning' and ql['iterations'] == d.agent.num_timesteps
-    # The values acted on are the learned table's, and learning is what found the detour.
+    # The values acted on are the learned table's, near value iteration's.
     mdp = d.route_mdp
     q = np.where(mdp.action_mask, d.agent.q_table, -np.inf)
     np.testing.assert_array_equal(mdp.V, q.max(axis=1)[:len(NODES)])
+    assert ql['mdp_expected_time'] == pytest.approx(vi['mdp_expected_time'], rel=0.01)
     _, untrained = decide(solver='q_learning', q_learning_steps=1)
-    assert untrained['route_nodes'] == [0, 1, 2, 3]
+    assert untrained['route_nodes'] == warm

@@ -133,6 +133,7 @@ class Decider:
         self.route_mdp = None
         self.agent = None
         self.agent_layout = None   # (goal, states) the Q-table was learned for
+        self._learned_success = None   # (E,) edge beliefs the Q-table was learned on
         self.plan = np.zeros((0, 2))
         self.goal_node = None
         self.pose = None
@@ -408,9 +409,15 @@ class Decider:
         """Q-learning on the route env from the current node; the MDP adopts its policy.
 
         The table carries over from re-solve to re-solve toward one goal (the agent's
-        memory of the route values). A new goal or roadmap starts from what the model says
-        before any evidence, :meth:`RouteMDP.retry_q` of the prior beliefs: what the scans
-        and traversals changed since, the agent learns from the env's experience.
+        memory of the route values), and each re-solve first moves it by what the model
+        says the new evidence changed: :meth:`RouteMDP.retry_q` of the beliefs now minus
+        that of the beliefs the table was learned on. A blocker's evidence touches the
+        values of every state upstream of its edge; learned by experience alone, a
+        running mean whose old samples predate the sighting, they lagged by seconds of
+        scans (the robot stood at the blocker while the table still chose its edge). A new
+        goal or roadmap starts from the model's values outright. What the retry model
+        leaves out (failures that last the visit: going round instead of retrying), the
+        agent learns from the env's experience.
         """
         s = self.settings
         env = RouteEnv(mdp, start=self.current_node,
@@ -419,26 +426,31 @@ class Decider:
         # The extra 'just found blocked' states come and go with the lasting edges; a table
         # learned for another layout would put its rows on the wrong states.
         layout = (mdp.goal, mdp.state_node.tobytes(), mdp.blocked_slot.tobytes())
+        model = mdp.retry_q(mdp.success)
         agent = self.agent
         if agent is None or self.agent_layout is None or self.agent_layout[0] != mdp.goal:
-            q_init = mdp.retry_q(self.beliefs.prior)
-        elif self.agent_layout != layout:
-            # Same goal, other extra states: a node keeps its row, an extra state takes
-            # its node's (the ways on from there, less the edge just found blocked).
-            n = self.roadmap.n_nodes
-            known = agent.q_table[:n][mdp.state_node]
-            q_init = np.where(mdp.action_mask & np.isfinite(known), known,
-                              mdp.retry_q(self.beliefs.prior))
+            q_init = model
         else:
-            q_init = None
+            if self.agent_layout == layout:
+                known = agent.q_table
+            else:
+                # Same goal, other extra states: a node keeps its row, an extra state takes
+                # its node's (the ways on from there, less the edge just found blocked).
+                known = agent.q_table[:self.roadmap.n_nodes][mdp.state_node]
+            then, ok = mdp.retry_q(self._learned_success), np.isfinite(known) & mdp.action_mask
+            q_init = model.copy()
+            q_init[ok] = known[ok] + (model[ok] - then[ok])
+        if agent is not None and self.agent_layout == layout:
             agent.set_env(env)
-        if q_init is not None:
+            agent.q_table[...] = q_init
+        else:
             self.agent = agent = BatchQLearning(
                 env, n_envs=s.q_learning_envs, learning_rate=s.q_learning_rate,
                 gamma=s.gamma, exploration_initial_eps=s.q_exploration_initial_eps,
                 exploration_final_eps=s.q_exploration_final_eps,
                 exploration_fraction=s.q_exploration_fraction, q_init=q_init, seed=s.seed)
             self.agent_layout = layout
+        self._learned_success = mdp.success.copy()
         agent.learn(s.q_learning_steps)
         q = np.where(mdp.action_mask, agent.q_table, -np.inf)
         mdp.set_policy(q.argmax(axis=1), V=np.where(mdp.state_reachable, q.max(axis=1), 0.0))

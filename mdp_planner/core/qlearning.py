@@ -179,7 +179,8 @@ class QLearning:
             raise ValueError(f'env has {n_states} x {n_actions} state-actions, the Q-table '
                              f'{self.q_table.shape}')
         mask = getattr(getattr(env, 'unwrapped', env), 'action_mask', None)
-        if isinstance(mask, np.ndarray):
+        if isinstance(mask, np.ndarray) and not np.array_equal(mask, self.action_mask):
+            # (The per-state action lists take 0.1 s on warehouse's 6900 nodes: only anew.)
             mask = np.asarray(mask, dtype=bool).reshape(self.q_table.shape)
             # Actions that appear start at 0; actions that vanish are never taken again.
             self.q_table[mask & ~self.action_mask] = 0.0
