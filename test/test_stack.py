@@ -203,6 +203,19 @@ def test_blocked_corridor_reroutes(executor, tmp_path):
     assert gap.min() > 0.25 + 0.1
 
 
+# Same known failure as test_blocked_corridor_reroutes (the blocker is seen late, with the
+# scan detection default of today, and grazed); runs and reports, XPASS when it passes.
+@pytest.mark.xfail(reason='late reroute at the demo blocker: as test_blocked_corridor_reroutes',
+                   strict=False)
+def test_q_learning_reroutes_around_the_blocker(executor, tmp_path):
+    record, plans, code, out = drive(executor, tmp_path, DEFAULT_MAP, (-2.0, -0.5, 0.0),
+                                     (1.9, 0.5, 0.0), '--demo-blocker',
+                                     '-p', 'decision_node:solver:=q_learning')
+    check_arrival(record, code, out)
+    assert record.blockers, 'no blocker was placed'
+    assert record.route_changes() >= 1, out[-3000:]
+
+
 def test_multi_process(executor, tmp_path):
     record, plans, code, out = drive(executor, tmp_path, DEFAULT_MAP, (-2.0, -0.5, 0.0),
                                      (0.55, 0.55, 0.0), '--processes', timeout=90)
