@@ -71,8 +71,7 @@ def test_q_learning_routes_are_within_5_percent_of_value_iteration(roadmap):
 
 
 @pytest.mark.parametrize('lasting', [False, True])
-def test_q_learning_leaves_a_sighted_blocker_at_the_scan_value_iteration_does(roadmap,
-                                                                             lasting):
+def test_q_learning_leaves_a_sighted_blocker_when_value_iteration_does(roadmap, lasting):
     # The robot in front of a blocker on the next edge of its plan: each scan adds one
     # sighting's worth of evidence, as decision_node does at 10 Hz. A table that learned
     # the new values by experience alone kept the blocked edge for seconds of scans.
