@@ -203,6 +203,15 @@ def test_blocked_corridor_reroutes(executor, tmp_path):
     assert gap.min() > 0.25 + 0.1
 
 
+def test_q_learning_reroutes_around_the_blocker(executor, tmp_path):
+    record, plans, code, out = drive(executor, tmp_path, DEFAULT_MAP, (-2.0, -0.5, 0.0),
+                                     (1.9, 0.5, 0.0), '--demo-blocker',
+                                     '-p', 'decision_node:solver:=q_learning')
+    check_arrival(record, code, out)
+    assert record.blockers, 'no blocker was placed'
+    assert record.route_changes() >= 1, out[-3000:]
+
+
 def test_one_process(executor, tmp_path):
     record, plans, code, out = drive(executor, tmp_path, DEFAULT_MAP, (-2.0, -0.5, 0.0),
                                      (0.55, 0.55, 0.0), '--one-process', timeout=90)
