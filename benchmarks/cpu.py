@@ -137,7 +137,7 @@ def measure_driving(map_path, start, goal, workdir, timeout=150.0) -> dict:
     """CPU shares while driving ``start`` -> ``goal``, plus the drive's own figures."""
     rec_path = Path(workdir) / 'cpu_run.json'
     listener = Listener()
-    cmd = STACK + ['--processes', '--map', str(map_path), '--start', *map(str, start),
+    cmd = STACK + ['--map', str(map_path), '--start', *map(str, start),
                    '--goal', *map(str, goal), '--timeout', str(timeout), '--record',
                    str(rec_path), *REAL_TIME]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -161,7 +161,7 @@ def measure_driving(map_path, start, goal, workdir, timeout=150.0) -> dict:
 def measure_idle(map_path, settle, idle) -> dict:
     """CPU shares of the served stack with no goal, ``settle`` s after the roadmap."""
     listener = Listener()
-    cmd = STACK + ['--processes', '--serve', '--map', str(map_path),
+    cmd = STACK + ['--serve', '--map', str(map_path),
                    '--timeout', str(settle + idle + 120), *REAL_TIME]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)

@@ -163,8 +163,8 @@ def stop(proc) -> None:
 def footprint(map_path, processes, settle=25.0):
     """Peak resident memory [MB] of the stack serving ``map_path``."""
     cmd = STACK + ['--serve', '--timeout', str(settle + 5), '--map', str(map_path)]
-    if processes:
-        cmd.append('--processes')
+    if not processes:
+        cmd.append('--one-process')
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     peak, t0 = 0.0, time.monotonic()
