@@ -218,8 +218,14 @@ class DecisionNode(ManagedNode):
         if pose is None:
             return  # no map-frame pose yet
         with self._lock:
+            first = self._in_pose is None
             self._in_pose = np.array(pose[:3])
-        self._wake.set()
+            waiting = bool(self._in_scans)
+        # odom comes at 50 Hz, scans at 10: a step per scan tracks the robot closely enough
+        # (2 cm at 0.22 m/s) at a fifth of the steps. Scans waiting for odometry to reach
+        # their stamp are stepped now.
+        if first or waiting:
+            self._wake.set()
 
     def scan_callback(self, msg):
         reason = check_laser_scan(msg)
