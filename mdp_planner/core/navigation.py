@@ -150,6 +150,11 @@ class Navigation:
         return self.outcome is None
 
     # ------------------------------------------------------------------ inputs
+    @property
+    def rejected(self) -> bool:
+        """The planner answered the goal with an empty plan."""
+        return self._rejected_at is not None
+
     def on_plan(self, points, now: float) -> None:
         """A ``plan`` (N, 2) [m]: empty answers the goal with a rejection, else the target."""
         if not self.active or self.state == 'canceling':

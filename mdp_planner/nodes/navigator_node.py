@@ -52,6 +52,7 @@ except ImportError as exc:  # a pip-only set-up whose interface build failed
     NAV2_MSGS_ERROR = str(exc)
 
 ECHO_WAIT = 0.5  # [s wall] a new goal waits at most this long for our own stop to come back
+GOAL_RESEND = 5.0  # [s wall] a goal the planner has not answered this long is sent once more
 CLEAR_WAIT = 5.0  # [s wall] ... and this long for planner_node to answer clear_goal
 # Lines logged from now on only: an error from before a goal is no reason for it.
 ROSOUT_NEW = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -105,6 +106,8 @@ class _Goal:
         self.nav = nav
         self.request = request
         self.sent = False          # published on goal_pose
+        self.sent_at = 0.0         # [s wall] when
+        self.resent = False
         self.done = Future()
 
 
@@ -267,6 +270,12 @@ class NavigatorNode(ManagedNode):
             return
         if not goal.sent:
             self._send_goal(goal)
+        elif (not goal.resent and goal.nav.state == 'planning' and not goal.nav.rejected
+              and time.monotonic() - goal.sent_at > GOAL_RESEND):
+            # Lost while the planner's subscription was still being matched (a stack
+            # starting up): once more costs at most one replan of the same goal.
+            goal.sent, goal.resent = False, True
+            self._send_goal(goal)
         outcome = goal.nav.update(self._now())
         if outcome is not None:
             self._finish(goal, outcome)
@@ -390,7 +399,7 @@ class NavigatorNode(ManagedNode):
         msg.pose = goal.request.pose
         self._goal_echoes += 1
         self.goal_pub.publish(msg)
-        goal.sent = True
+        goal.sent, goal.sent_at = True, time.monotonic()
 
     def _stop_robot(self, goal_xy, why: str):
         """Empty the plan: decision_node empties the route; an empty route stops the controller.
