@@ -20,6 +20,7 @@ from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import LaserScan
 from test_stack import run_while_spinning
 
+from mdp_planner.core.polyline import point_segment_distance
 from mdp_planner.nodes.qos import LATCHED, SENSOR
 from mdp_planner.package_paths import DEFAULT_START_POSE
 
@@ -146,7 +147,9 @@ def test_render_on_the_bag_matches_render_on_the_record(drive):
     driven = np.asarray(from_json.trajectory)[:, 1:3]
     assert np.allclose(driven[0], DEFAULT_START_POSE[:2], atol=0.02), driven[0]
     bagged = np.asarray(from_bag.trajectory)[:, 1:3]
-    gaps = np.linalg.norm(bagged[:, None, :] - driven[None, :, :], axis=2).min(axis=1)
+    # To the driven polyline, not its points: either side may miss odometry for a moment
+    # (a busy process), and the robot covers 0.1 m in 0.45 s.
+    gaps = point_segment_distance(bagged, driven[:-1], driven[1:]).min(axis=1)
     assert gaps.max() < 0.05, (gaps.max(), bagged[gaps.argmax()])
     assert np.allclose(bagged[-1], driven[-1], atol=0.02), (bagged[-1], driven[-1])
     assert np.hypot(*(driven[-1] - from_json.goal[:2])) <= from_json.goal_tolerance

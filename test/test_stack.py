@@ -198,9 +198,10 @@ def test_blocked_corridor_reroutes(executor, tmp_path):
     assert record.route_changes() >= 1, out[-3000:]
     bx, by = record.blockers[-1]['poses'][0]
     traj = np.asarray(record.trajectory)
-    # The robot (radius 0.105 m) never overlapped the 0.5 m blocker box.
-    gap = np.maximum(np.abs(traj[:, 1] - bx), np.abs(traj[:, 2] - by))
-    assert gap.min() > 0.25 + 0.1
+    # The robot (radius 0.105 m) never overlapped the 0.5 m blocker box (axis-aligned): the
+    # distance from its centre to the box, corners included, stays above 0.1 m.
+    outside = np.maximum(np.abs(traj[:, 1:3] - (bx, by)) - 0.25, 0.0)
+    assert np.hypot(outside[:, 0], outside[:, 1]).min() > 0.1
 
 
 def test_q_learning_reroutes_around_the_blocker(executor, tmp_path):
