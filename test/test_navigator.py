@@ -383,3 +383,39 @@ def test_without_nav2_msgs_the_node_says_why_and_idles():
                          timeout=60)
     assert out.returncode == 0 and 'idle ok' in out.stdout, out.stdout + out.stderr
     assert 'nav2_msgs cannot be imported' in out.stderr and 'not served' in out.stderr
+
+
+def test_a_goal_the_planner_missed_is_sent_once_more(executor):
+    """A goal lost in discovery (the planner drops the first) is sent again after 5 s."""
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Path
+
+    from mdp_planner.nodes.conversions import path_to_msg
+    from mdp_planner.nodes.navigator_node import GOAL_RESEND, NavigatorNode
+    from mdp_planner.nodes.qos import LATCHED, RELIABLE
+    navigator = NavigatorNode()
+    executor.add_node(navigator)
+    planner = rclpy.create_node('planner_node')
+    executor.add_node(planner)
+    plan_pub = planner.create_publisher(Path, 'plan', LATCHED)
+    goals = []
+
+    def on_goal(msg):
+        goals.append(msg)
+        if len(goals) == 2:  # the first is "lost"; the second gets its plan
+            end = (msg.pose.position.x, msg.pose.position.y)
+            plan_pub.publish(path_to_msg(np.array([(0.0, 0.0), end]), 'map',
+                                         planner.get_clock().now().to_msg()))
+    planner.create_subscription(PoseStamped, 'goal_pose', on_goal, RELIABLE)
+    client = NavigateClient(executor)
+    assert client.client.wait_for_server(timeout_sec=20.0)
+    assert client.go_to_pose(1.0, 0.0)
+    assert client.spin(lambda: goals, 10.0)
+    t0 = time.monotonic()
+    assert client.spin(lambda: len(goals) == 2, GOAL_RESEND + 5.0)
+    assert time.monotonic() - t0 > GOAL_RESEND - 1.0
+    assert client.spin(lambda: navigator._goal.nav.state == 'driving', 5.0)
+    client.spin(lambda: False, GOAL_RESEND + 1.0)
+    assert len(goals) == 2  # once more, not every 5 s
+    client.node.destroy_node()
