@@ -402,7 +402,7 @@ def test_a_goal_the_planner_missed_is_sent_once_more(executor):
     goals = []
 
     def on_goal(msg):
-        goals.append(msg)
+        goals.append(time.monotonic())
         if len(goals) == 2:  # the first is "lost"; the second gets its plan
             end = (msg.pose.position.x, msg.pose.position.y)
             plan_pub.publish(path_to_msg(np.array([(0.0, 0.0), end]), 'map',
@@ -411,10 +411,8 @@ def test_a_goal_the_planner_missed_is_sent_once_more(executor):
     client = NavigateClient(executor)
     assert client.client.wait_for_server(timeout_sec=20.0)
     assert client.go_to_pose(1.0, 0.0)
-    assert client.spin(lambda: goals, 10.0)
-    t0 = time.monotonic()
-    assert client.spin(lambda: len(goals) == 2, GOAL_RESEND + 5.0)
-    assert time.monotonic() - t0 > GOAL_RESEND - 1.0
+    assert client.spin(lambda: len(goals) == 2, GOAL_RESEND + 15.0)
+    assert goals[1] - goals[0] > GOAL_RESEND - 1.0   # not at once: after the wait
     assert client.spin(lambda: navigator._goal.nav.state == 'driving', 5.0)
     client.spin(lambda: False, GOAL_RESEND + 1.0)
     assert len(goals) == 2  # once more, not every 5 s

@@ -82,6 +82,9 @@ class StackMonitor(Node):
         self.demo_blocker = demo_blocker
         # Named, not counted: other nodes (navigator_node) subscribe goal_pose too.
         self.goal_listeners = {planner_name} | ({recorder} if recorder else set())
+        # The recorder must also have odom before the robot moves: with a process per node
+        # it found the sim's topics seconds after the planner's, and bags lost the start.
+        self.recorder = recorder
         self.have_map = False
         self.pose = None
         self.goal_sent = False
@@ -224,7 +227,12 @@ class StackMonitor(Node):
         """Names of the nodes that must hear the goal but do not subscribe ``goal_pose`` yet."""
         heard = {info.node_name for info in
                  self.get_subscriptions_info_by_topic(self.goal_pub.topic_name)}
-        return self.goal_listeners - heard
+        missing = self.goal_listeners - heard
+        if self.recorder and self.recorder not in {
+                info.node_name for info in self.get_subscriptions_info_by_topic(
+                    self.get_namespace().rstrip('/') + '/odom')}:
+            missing.add(self.recorder)
+        return missing
 
     def send_goal(self):
         """Publish the goal (and any blockers given up front)."""
