@@ -149,6 +149,7 @@ class MapNode(ManagedNode):
         self._map_pending = False  # a topic map arrived that the roadmap does not cover yet
         self._keepout_published = False
         self._roadmap_msg = None   # the newest roadmap built, published once active
+        self._published_roadmap = None  # the roadmap message last published
         self.grid = self.keepout = self.served = self.roadmap = self.map_msg = None
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix='roadmap')
         self._loader = ThreadPoolExecutor(max_workers=1, thread_name_prefix='map_load')
@@ -182,10 +183,21 @@ class MapNode(ManagedNode):
     def activate(self):
         """Publish what configure loaded (and the roadmap, once built)."""
         self._publish_maps({'map', 'keepout'})
+        self._publish_roadmap()
+
+    def _publish_roadmap(self):
+        # Under the lock, once per build: activate and a build finishing at that moment
+        # both published the same roadmap before (a flaky duplicate in the tests).
         with self._lock:
             msg = self._roadmap_msg
-        if msg is not None:
-            self.roadmap_pub.publish(msg)
+            if msg is not None and self.is_active and msg is not self._published_roadmap:
+                self.roadmap_pub.publish(msg)
+                self._published_roadmap = msg
+
+    def deactivate(self):
+        """Forget what went out: the next activate publishes the roadmap again."""
+        with self._lock:
+            self._published_roadmap = None
 
     def cleanup(self):
         """Drop the queued loads and builds (a running build finishes unpublished)."""
@@ -594,8 +606,7 @@ class MapNode(ManagedNode):
         n_comp = len(np.unique(roadmap.components())) if len(roadmap.nodes) else 0
         what = f'{len(roadmap.nodes)} nodes, {len(roadmap.edges)} edges, {n_comp} components'
         active = self.is_active  # else activate publishes it
-        if active:
-            self.roadmap_pub.publish(msg)
+        self._publish_roadmap()
         self.get_logger().info(f'{"published" if active else "built"} roadmap: {what}, '
                                f'built in {elapsed * 1000:.0f} ms')
 
