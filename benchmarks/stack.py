@@ -20,7 +20,6 @@ import argparse
 import itertools
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -34,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 MAPS = ROOT / 'config' / 'maps'
 sys.path.insert(0, str(ROOT))
 
+from mdp_planner.bringup import interrupt  # noqa: E402
 from mdp_planner.core.maps import rooms_and_doors  # noqa: E402
 from mdp_planner.core.occupancy import OccupancyGrid  # noqa: E402
 from mdp_planner.core.polyline import path_length  # noqa: E402
@@ -151,13 +151,7 @@ def rss_of_tree(pid):
 
 def stop(proc) -> None:
     """Ctrl-C the stack started as ``proc`` (it stops its node processes); wait for it."""
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGINT)
-    try:
-        proc.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
+    interrupt(proc, 30)
 
 
 def footprint(map_path, processes, settle=25.0):

@@ -244,16 +244,22 @@ def start_tap(args, record):
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, start_new_session=True)
 
 
+def interrupt(proc, timeout: float) -> None:
+    """Ctrl-C ``proc``'s process group, wait up to ``timeout`` [s], then SIGKILL it."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGINT)
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
 def stop_tap(tap, args) -> None:
     """Stop the tap process: on SIGINT it writes the bag's metadata and closes the server."""
     if tap is None:
         return
-    if tap.poll() is None:
-        os.killpg(tap.pid, signal.SIGINT)
-    try:
-        tap.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        os.killpg(tap.pid, signal.SIGKILL)
+    interrupt(tap, 15)
     if args.bag:
         print(f'bag written to {args.bag}')
 
