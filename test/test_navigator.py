@@ -394,9 +394,11 @@ def test_a_goal_the_planner_missed_is_sent_once_more(executor):
     from mdp_planner.nodes.conversions import path_to_msg
     from mdp_planner.nodes.navigator_node import GOAL_RESEND, NavigatorNode
     from mdp_planner.nodes.qos import LATCHED, RELIABLE
-    navigator = NavigatorNode()
+    # A namespace of its own: the module's stack (its navigator, its odometry) still runs.
+    ns = 'resend_test'
+    navigator = NavigatorNode(namespace=ns)
     executor.add_node(navigator)
-    planner = rclpy.create_node('planner_node')
+    planner = rclpy.create_node('planner_node', namespace=ns)
     executor.add_node(planner)
     plan_pub = planner.create_publisher(Path, 'plan', LATCHED)
     goals = []
@@ -408,7 +410,7 @@ def test_a_goal_the_planner_missed_is_sent_once_more(executor):
             plan_pub.publish(path_to_msg(np.array([(0.0, 0.0), end]), 'map',
                                          planner.get_clock().now().to_msg()))
     planner.create_subscription(PoseStamped, 'goal_pose', on_goal, RELIABLE)
-    client = NavigateClient(executor)
+    client = NavigateClient(executor, namespace=ns)
     assert client.client.wait_for_server(timeout_sec=20.0)
     assert client.go_to_pose(1.0, 0.0)
     assert client.spin(lambda: len(goals) == 2, GOAL_RESEND + 15.0)
