@@ -22,7 +22,7 @@ from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.core.roadmap import build_prm
 from mdp_planner.nodes.conversions import (grid_to_msg, msg_to_points, quaternion_to_yaw,
                                            roadmap_to_markers, yaw_to_quaternion)
-from mdp_planner.nodes.planner_node import PlannerNode
+from mdp_planner.nodes.planner_node import KEEPOUT_WAIT, PlannerNode
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
 
 RADIUS = 0.2
@@ -100,9 +100,13 @@ class Harness:
         return self.io.get_clock().now().to_msg()
 
     def publish_world(self, grid, roadmap=None):
+        """Map and roadmap; an empty keepout grid, as map_node's "no mask"."""
         gen = self.planner.planner._gen
         before = dict(gen)
         self.map_pub.publish(grid_to_msg(grid, 'map', self.stamp()))
+        empty = OccupancyGridMsg()
+        empty.header.frame_id = 'map'
+        self.keepout_pub.publish(empty)
         if roadmap is not None:
             self.roadmap_pub.publish(roadmap_to_markers(roadmap.nodes, roadmap.edges, 'map',
                                                         self.stamp()))
@@ -598,6 +602,40 @@ def test_start_fallbacks_and_grid_mode_without_roadmap(ros, executor):
     h.send_goal(4.5, 1.0)
     msg = h.wait_plan(ends_at(4.5, 1.0))
     check_plan(msg, inflated, (1.5, 2.0), (4.5, 1.0), 0.0)
+
+
+def test_a_goal_waits_for_the_keepout_mask_of_a_publisher_already_there(ros, executor):
+    # In a stack of processes the planner can match map and roadmap before keepout_mask:
+    # a goal then must not be planned straight through the keepout zone.
+    h = Harness(ros, executor, graph='grid', smoothing='shortcut')
+    grid = room_map()
+    h.map_pub.publish(grid_to_msg(grid, 'map', h.stamp()))
+    assert spin_until(executor, lambda: h.planner.planner.grid is not None)
+    h.set_odom(1.0, 1.0)
+    h.send_goal(2.5, 1.0)
+    assert h.quiet_for(0.5)                # held: a mask publisher exists
+    mask = np.zeros_like(grid.data)
+    mask[0:30, 30:35] = 100                # a keepout wall across the straight line
+    h.keepout_pub.publish(grid_to_msg(OccupancyGrid(mask, 0.05), 'map', h.stamp()))
+    first = h.wait_plan(lambda p: True, timeout=5.0)
+    assert first is not None and ends_at(2.5, 1.0)(first)
+    assert msg_to_points(first)[:, 1].max() > 1.45      # around the wall
+    assert any('before the keepout mask' in m for m in h.log.texts())
+
+
+def test_a_keepout_publisher_that_never_sends_holds_goals_once(ros, executor):
+    # Held for KEEPOUT_WAIT, not forever, and only the first goal.
+    h2 = Harness(ros, executor, graph='grid', smoothing='shortcut')
+    grid = room_map()
+    h2.map_pub.publish(grid_to_msg(grid, 'map', h2.stamp()))
+    assert spin_until(executor, lambda: h2.planner.planner.grid is not None)
+    h2.set_odom(1.0, 1.0)
+    h2.send_goal(2.5, 1.0)
+    assert h2.wait_plan(ends_at(2.5, 1.0), timeout=KEEPOUT_WAIT + 5.0) is not None
+    h2.send_goal(2.0, 1.0)
+    start = time.monotonic()
+    assert h2.wait_plan(ends_at(2.0, 1.0), timeout=KEEPOUT_WAIT + 5.0) is not None
+    assert time.monotonic() - start < KEEPOUT_WAIT
 
 
 def test_keepout_mask_topic(ros, executor):

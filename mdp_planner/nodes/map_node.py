@@ -459,12 +459,15 @@ class MapNode(ManagedNode):
             self.keepout_pub.publish(grid_to_msg(self.keepout, frame, stamp))
             self._keepout_published = True
             self.get_logger().info(f'published keepout mask {self.served[1]}')
-        elif 'keepout' in which and self._keepout_published:
-            # An empty grid tells a latched subscriber (planner_node) the mask is gone.
+        elif 'keepout' in which:
+            # An empty grid tells a latched subscriber (planner_node) there is no mask, or
+            # that it is gone: planner_node holds a goal until it knows which.
             msg = OccupancyGridMsg()
             msg.header.frame_id, msg.header.stamp = frame, stamp
             self.keepout_pub.publish(msg)
-            self.get_logger().info('keepout mask cleared: published an empty grid')
+            if self._keepout_published:
+                self.get_logger().info('keepout mask cleared: published an empty grid')
+            self._keepout_published = False
 
     async def load_map_callback(self, request, response):
         """nav_msgs/srv/LoadMap as map_server serves it: switch to ``map_url``, then answer.

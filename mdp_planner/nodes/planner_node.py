@@ -62,6 +62,9 @@ except ImportError as exc:  # a pip-only set-up whose interface build failed
     NAV2_MSGS_ERROR = str(exc)
 
 START_GRACE = 2.0  # [s wall] a goal waits this long after start-up for the first robot pose
+# [s wall] a goal waits this long for the latched keepout mask of a publisher already there
+# (matched after map and roadmap: a plan without it may cross a keepout zone)
+KEEPOUT_WAIT = 2.0
 
 
 def _check_start(value):
@@ -191,6 +194,7 @@ class _Goal:
 
     xy_yaw: tuple
     error: str = ''
+    received: float = field(default_factory=time.monotonic)  # [s wall]
 
 
 class PlannerNode(ManagedNode):
@@ -244,7 +248,9 @@ class PlannerNode(ManagedNode):
         self._pose_seen = False     # the map-frame robot pose has been there
         self._initial = None        # (x, y, yaw) from initialpose
         self._last_key = None       # what was last published, to skip identical replans
-        self._grace = None          # the one timer that replans when START_GRACE is over
+        self._grace = None          # the one timer that replans when a wait is over
+        self._keepout_seen = False  # a keepout_mask message (a mask or an empty grid) came
+        self._keepout_deadline = None  # [s wall] goals wait for the keepout mask until then
         self.last_plan = None       # the core Plan behind the last publication
         self.localization = MapPose(self, self.params, self._drop)
         # The worker triggers this after answering a request: it wakes the executor, which
@@ -257,8 +263,8 @@ class PlannerNode(ManagedNode):
         self.plan_pub = self.create_lifecycle_publisher(Path, 'plan', LATCHED)
         self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
         self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED)
-        self.create_subscription(OccupancyGridMsg, 'keepout_mask', self.keepout_callback,
-                                 LATCHED)
+        self._keepout_topic = self.create_subscription(
+            OccupancyGridMsg, 'keepout_mask', self.keepout_callback, LATCHED).topic_name
         self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
         self.create_subscription(PoseWithCovarianceStamped, 'initialpose',
                                  self.initialpose_callback, RELIABLE)
@@ -584,9 +590,11 @@ class PlannerNode(ManagedNode):
                 log.info(f'map: {grid.width} x {grid.height} cells at {grid.resolution} m')
         if 'keepout' in inbox:
             msg = inbox['keepout']
+            self._keepout_seen = True
             if msg.info.width == 0 or msg.info.height == 0:
-                self.planner.set_keepout(None)
-                log.info('keepout mask cleared')
+                if self.planner.keepout is not None:  # else: map_node says it has none
+                    self.planner.set_keepout(None)
+                    log.info('keepout mask cleared')
             else:
                 mask = self._grid('keepout_mask', msg, frame, cells)
                 if mask is not None:
@@ -687,12 +695,16 @@ class PlannerNode(ManagedNode):
         wait = START_GRACE - (time.monotonic() - self._started)
         if self.localization.pose() is None and self._initial is None and wait > 0.0:
             log.info('goal received before the robot pose: waiting for it')
-            self._goal_waiting = True
-            if self._grace is None:
-                self._grace = threading.Timer(wait, self._post, kwargs={'_replan': True})
-                self._grace.daemon = True
-                self._grace.start()
+            self._wait(wait)
             return
+        if not self._keepout_seen and self.count_publishers(self._keepout_topic) > 0:
+            if self._keepout_deadline is None:  # once: a publisher that never sends costs 2 s
+                self._keepout_deadline = goal.received + KEEPOUT_WAIT
+                log.info('goal received before the keepout mask: waiting for it')
+            wait = self._keepout_deadline - time.monotonic()
+            if wait > 0.0:
+                self._wait(wait)
+                return
         plan, start, settings, elapsed = self._compute(PlanRequest(goal.xy_yaw))
         gx, gy, gyaw = goal.xy_yaw
         if not plan.ok:
@@ -704,6 +716,15 @@ class PlannerNode(ManagedNode):
             log.info(f'plan: {len(plan.points)} poses, {plan.length:.2f} m on the {plan.graph} '
                      f'({settings.algorithm}, smoothing {settings.smoothing}) in '
                      f'{elapsed * 1e3:.1f} ms')
+
+    def _wait(self, seconds: float):
+        """Hold the current goal; replan when something arrives or ``seconds`` [s] pass."""
+        self._goal_waiting = True
+        if self._grace is not None:
+            self._grace.cancel()
+        self._grace = threading.Timer(seconds, self._post, kwargs={'_replan': True})
+        self._grace.daemon = True
+        self._grace.start()
 
     def _path(self, points, final_yaw=None) -> Path:
         return path_to_msg(np.asarray(points, dtype=np.float64).reshape(-1, 2),
