@@ -6,7 +6,9 @@ session so that two test runs on one machine never hear each other.
 """
 
 import os
+import signal
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -41,6 +43,46 @@ def roadmap_cache_home(tmp_path_factory):
         os.environ.pop('XDG_CACHE_HOME', None)
     else:
         os.environ['XDG_CACHE_HOME'] = old
+
+
+def our_processes():
+    """Process ids of live mdp_planner processes on this session's ROS domain, not ours."""
+    domain = f"ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']}".encode()
+    found = []
+    for entry in Path('/proc').iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            stat = (entry / 'stat').read_text()
+            if stat.rsplit(')', 1)[1].split()[0] == 'Z':
+                continue    # dead, not yet reaped
+            cmdline = (entry / 'cmdline').read_bytes()
+            environ = (entry / 'environ').read_bytes().split(b'\0')
+        except OSError:
+            continue        # gone meanwhile, or not ours to read
+        if b'mdp_planner' in cmdline and domain in environ:
+            found.append(int(entry.name))
+    return found
+
+
+@pytest.fixture(scope='module', autouse=True)
+def no_process_left_behind():
+    """After each module: no node process of ours may outlive its test (kill and warn).
+
+    A leftover sim_node would go on publishing clock and odometry into the next test.
+    """
+    yield
+    deadline = time.monotonic() + 10.0
+    while our_processes() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = our_processes()
+    for pid in left:
+        try:
+            cmd = (Path('/proc') / str(pid) / 'cmdline').read_bytes().replace(b'\0', b' ')
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            continue
+        warnings.warn(f'process {pid} outlived its test module, killed: {cmd.decode()[:200]}')
 
 
 @pytest.fixture(scope='session')

@@ -10,6 +10,7 @@ import math
 import os
 import signal
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -215,3 +216,29 @@ def test_launch_file_takes_the_arguments_a_distro_user_passes():
     sim = next(c for c in nodes if any(kw.arg == 'name' and kw.value.value == 'sim_node'
                                        for kw in c.keywords))
     assert 'use_sim' in ast.unparse(sim), 'sim_node must start only with use_sim'
+
+
+def test_node_processes_die_with_a_killed_stack():
+    # The nodes run in sessions of their own; a SIGKILLed stack must not leave them
+    # publishing a robot into the next run.
+    code = ('import sys, time\n'
+            'from mdp_planner.bringup import child_process\n'
+            'print(child_process(["sleep", "60"]).pid, flush=True)\n'
+            'time.sleep(60)\n')
+    parent = subprocess.Popen([sys.executable, '-c', code], stdout=subprocess.PIPE, text=True)
+    child = int(parent.stdout.readline())
+    assert os.getpgid(child) == child            # its own session: Ctrl-C reaches the stack
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        try:
+            state = open(f'/proc/{child}/stat').read().rsplit(')', 1)[1].split()[0]
+        except FileNotFoundError:
+            break
+        if state == 'Z':                         # dead, waiting for init to reap it
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(child, signal.SIGKILL)
+        pytest.fail('the child outlived the killed stack')

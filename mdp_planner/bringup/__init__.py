@@ -15,6 +15,8 @@ planner rejects ends the run at once with the planner's reason.
 from __future__ import annotations
 
 import argparse
+import ctypes
+import functools
 import importlib
 import json
 import os
@@ -203,6 +205,28 @@ def node_command(name: str, params_file: str, overrides: dict, namespace: str = 
                   write_overrides(path, name, overrides, namespace)]
 
 
+def _die_with_parent(libc, parent: int):
+    """In a child before exec: SIGKILL when the stack dies (Linux prctl PR_SET_PDEATHSIG).
+
+    The nodes run in sessions of their own (a terminal's Ctrl-C reaches the stack, which
+    stops them in order); if the stack itself is killed, they must not live on as orphans
+    publishing a robot nobody watches.
+    """
+    libc.prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+    if os.getppid() != parent:     # the stack died before prctl
+        os._exit(1)
+
+
+def child_process(cmd, **kwargs) -> subprocess.Popen:
+    """Start ``cmd`` in a session of its own that dies with this process."""
+    if sys.platform.startswith('linux'):
+        # Loaded here: the child runs only preexec_fn between fork and exec (no imports).
+        kwargs['preexec_fn'] = functools.partial(
+            _die_with_parent, ctypes.CDLL(None, use_errno=True), os.getpid())
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, start_new_session=True,
+                            **kwargs)
+
+
 def start_processes(args, overrides) -> dict:
     """Start every node in its own Python process; return {name: Popen}.
 
@@ -211,9 +235,9 @@ def start_processes(args, overrides) -> dict:
     quiet = [] if args.verbose else ['--disable-stdout-logs']
     folder = args.log_path.parent / 'params'
     folder.mkdir(parents=True, exist_ok=True)
-    return {name: subprocess.Popen(
-        node_command(name, args.params_file, overrides[name], args.namespace, folder) + quiet,
-        stdout=subprocess.DEVNULL, start_new_session=True) for name in args.nodes}
+    return {name: child_process(
+        node_command(name, args.params_file, overrides[name], args.namespace, folder) + quiet)
+        for name in args.nodes}
 
 
 def make_nodes(names, overrides) -> list:
@@ -241,7 +265,7 @@ def start_tap(args, record):
     if args.foxglove:
         cmd += ['--foxglove-port', str(args.foxglove_port)]
         print(f'Foxglove live view on ws://localhost:{args.foxglove_port}', flush=True)
-    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, start_new_session=True)
+    return child_process(cmd)
 
 
 def interrupt(proc, timeout: float) -> None:
