@@ -25,6 +25,7 @@ Shutdown (and ``destroy_node``) deactivates and cleans up whatever state the nod
 from __future__ import annotations
 
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.lifecycle import LifecycleNode, LifecyclePublisher, TransitionCallbackReturn
 
 from mdp_planner.nodes.parameters import ParameterError
@@ -180,9 +181,13 @@ class ManagedNode(LifecycleNode):
     def destroy_node(self):
         """Shut down (deactivate, clean up) unless unconfigured, then destroy the node."""
         if self.configured:
-            if self.context.ok():
-                self.trigger_shutdown()
-            else:  # the context is gone (Ctrl-C): nothing can be published or announced
+            try:
+                if self.context.ok():
+                    self.trigger_shutdown()
+            except RCLError:
+                if self.context.ok():
+                    raise
+            if self.configured:  # the context is gone (Ctrl-C): nothing can be published
                 self._shut_down(deactivate=False)
         result = super().destroy_node()
         # rclpy leaves this to the garbage collector: until then the state machine holds the
