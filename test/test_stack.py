@@ -104,7 +104,16 @@ def drive(executor, tmp_path, map_path, start, goal, *extra, timeout=150.0):
                    str(record_path), *extra]
     code, out = run_while_spinning(executor, cmd, timeout)
     assert record_path.exists(), out
-    return RunRecord.load(str(record_path)), watcher.plans, code, out
+    return RunRecord.load(str(record_path)), watcher.plans, code, out + log_tail(tmp_path)
+
+
+def log_tail(folder, lines=25) -> str:
+    """The end of the run's node log: what a failed drive's assertion shows first."""
+    log = folder / 'stack.log'
+    if not log.exists():
+        return ''
+    return '\n--- stack.log, last lines ---\n' + '\n'.join(
+        log.read_text(errors='replace').splitlines()[-lines:])
 
 
 def check_arrival(record, code, out):
