@@ -12,7 +12,8 @@ import uuid
 
 import numpy as np
 import pytest
-from conftest import DEFAULT_MAP
+import yaml
+from conftest import DEFAULT_MAP, PARAMS
 from nav_msgs.msg import Path
 from rosbags.interfaces import QosDurability
 from rosbags.rosbag2 import Reader
@@ -37,7 +38,8 @@ TYPES = {
     '/walker_poses': 'geometry_msgs/msg/PoseArray',
 }
 LATCHED_TOPICS = ('/map', '/roadmap', '/plan', '/tf_static', '/amcl_pose')
-ODOM_RATE = 50.0  # [Hz] sim_node's odom_rate in config/params.yaml
+# [Hz] sim_node's odom_rate, as config/params.yaml sets it for the stack
+ODOM_RATE = yaml.safe_load(PARAMS.read_text())['/**/sim_node']['ros__parameters']['odom_rate']
 
 
 @pytest.fixture(scope='module')
