@@ -733,7 +733,7 @@ class ControllerTarget(Target):
                                                                   value='topic')]))
         self.cmds = []
         self.watch('cmd_vel', Twist, RELIABLE, self.cmd_oracle, self.cmds)
-        self.topic('route', Path, RELIABLE, path_strategy())
+        self.topic('route', Path, LATCHED, path_strategy())
         self.topic('plan', Path, LATCHED, path_strategy())
         self.topic('odom', Odometry, RELIABLE, odom_strategy())
         self.topic('scan', LaserScan, SENSOR, scan_strategy())
@@ -1014,7 +1014,7 @@ class NavigatorTarget(Target):
         self.goals = []
         self.topic('goal_pose', PoseStamped, RELIABLE, pose_stamped_strategy())
         self.topic('plan', Path, LATCHED, path_strategy())
-        self.topic('route', Path, RELIABLE, path_strategy())
+        self.topic('route', Path, LATCHED, path_strategy())
         self.topic('odom', Odometry, RELIABLE, odom_strategy())
         self.topic('cmd_vel', Twist, RELIABLE, twist_strategy())
         self.topic('collisions', UInt32, RELIABLE, st.builds(

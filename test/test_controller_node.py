@@ -69,7 +69,7 @@ class Probe:
         executor.add_node(self.node)
         self.executor = executor
         self.cmds, self.odom, self.poses = [], [], []
-        self.route_pub = self.node.create_publisher(Path, 'route', RELIABLE)
+        self.route_pub = self.node.create_publisher(Path, 'route', LATCHED)
         self.plan_pub = self.node.create_publisher(Path, 'plan', LATCHED)
         self.odom_pub = self.node.create_publisher(Odometry, 'odom', RELIABLE)
         self.scan_pub = self.node.create_publisher(LaserScan, 'scan', SENSOR)
@@ -202,6 +202,17 @@ def test_plan_is_followed_until_a_route_arrives(ros, executor):
     probe.plan_pub.publish(probe.path([[0.0, 0.0], [0.0, 2.0]]))
     spin_until(executor, lambda: False, timeout=0.3)
     assert np.allclose(ctrl._tracker.goal, [0.0, -2.0]), 'a route wins over later plans'
+
+
+def test_a_controller_matched_late_gets_the_route_in_force(ros, executor):
+    # CI: under load the controller matched decision_node's route publisher after the
+    # last route went out, and drove the plan into the blocker. The route is latched.
+    probe = Probe(executor)
+    probe.plan_pub.publish(probe.path([[0.0, 0.0], [0.0, 2.0]]))
+    probe.route_pub.publish(probe.path([[0.0, 0.0], [0.0, -2.0]]))
+    ctrl = make_controller(executor, sim_time=False, controller_type='pure_pursuit')
+    assert spin_until(executor, lambda: ctrl._tracker is not None
+                      and np.allclose(ctrl._tracker.goal, [0.0, -2.0]))
 
 
 def test_safety_distance_stops_forward_motion(ros, executor):

@@ -100,7 +100,7 @@ class StackMonitor(Node):
         self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED)
         self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
         self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
-        self.create_subscription(Path, 'route', self.route_callback, RELIABLE)
+        self.create_subscription(Path, 'route', self.route_callback, LATCHED)
         self.create_subscription(UInt32, 'collisions', self.collisions_callback, RELIABLE)
         self.create_subscription(PoseArray, 'walker_poses', self.walkers_callback, RELIABLE)
         self.create_subscription(Log, '/rosout', self.rosout_callback, ROSOUT_NEW)

@@ -114,7 +114,7 @@ class ControllerNode(ManagedNode):
         self._arrived = False
         self._careful_until = 0.0  # path arc length [m] up to which recovery tracking holds
         self.cmd_pub = self.create_lifecycle_publisher(Twist, 'cmd_vel', RELIABLE)
-        self.create_subscription(Path, 'route', self.route_callback, RELIABLE)
+        self.create_subscription(Path, 'route', self.route_callback, LATCHED)
         self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
         self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
         self.create_subscription(LaserScan, 'scan', self.scan_callback, SENSOR)

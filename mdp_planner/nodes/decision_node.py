@@ -152,7 +152,9 @@ class DecisionNode(ManagedNode):
         self._last_status = -math.inf
         self.localization = MapPose(self, self.params, self.drops.drop)
         self.decider = Decider(DeciderSettings.from_dict(self.params.values))
-        self.route_pub = self.create_lifecycle_publisher(Path, 'route', RELIABLE)
+        # Latched: a controller matched late (a busy machine, a restart) still gets the route
+        # that is in force; decision_node sends one only when it changes.
+        self.route_pub = self.create_lifecycle_publisher(Path, 'route', LATCHED)
         self.status_pub = self.create_lifecycle_publisher(String, 'decision_status', RELIABLE)
         self.beliefs_pub = self.create_lifecycle_publisher(MarkerArray, 'edge_beliefs', LATCHED)
         self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED)

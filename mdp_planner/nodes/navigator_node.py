@@ -146,10 +146,10 @@ class NavigatorNode(ManagedNode):
         self._clear_client = self._make_clear_client()
         self.goal_pub = self.create_lifecycle_publisher(PoseStamped, 'goal_pose', RELIABLE)
         self._stop_pub = self.create_lifecycle_publisher(Path, 'plan', LATCHED)
-        self._route_stop_pub = self.create_lifecycle_publisher(Path, 'route', RELIABLE)
+        self._route_stop_pub = self.create_lifecycle_publisher(Path, 'route', LATCHED)
         self.create_subscription(PoseStamped, 'goal_pose', self.goal_pose_callback, RELIABLE)
         self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
-        self.create_subscription(Path, 'route', self.route_callback, RELIABLE)
+        self.create_subscription(Path, 'route', self.route_callback, LATCHED)
         self.localization = MapPose(self, self.params, self._drops.drop)
         self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
         self.create_subscription(Twist, 'cmd_vel', self.cmd_vel_callback, RELIABLE)
@@ -426,7 +426,10 @@ class NavigatorNode(ManagedNode):
         if not via_planner:
             self._used_stop_pubs.append(self._stop_pub)
             self._stop_pub = self.create_lifecycle_publisher(Path, 'plan', LATCHED)
-        self._route_stop_pub = self.create_lifecycle_publisher(Path, 'route', RELIABLE)
+        # route is latched too (a controller matched late gets the route in force): the
+        # used publisher keeps this stop until the next goal goes out.
+        self._used_stop_pubs.append(self._route_stop_pub)
+        self._route_stop_pub = self.create_lifecycle_publisher(Path, 'route', LATCHED)
         self._stopped_goal = tuple(goal_xy)
         plan = 'asked of planner_node (clear_goal)' if via_planner else 'published'
         self.get_logger().info(f'stopping the robot ({why}): empty route published, empty '
