@@ -45,6 +45,14 @@ def roadmap_cache_home(tmp_path_factory):
         os.environ['XDG_CACHE_HOME'] = old
 
 
+def process_state(pid) -> str:
+    """The state letter of process ``pid`` (proc(5): R, S, Z for dead but unreaped ...).
+
+    Raises OSError when there is no such process (or it is not ours to read).
+    """
+    return (Path('/proc') / str(pid) / 'stat').read_text().rsplit(')', 1)[1].split()[0]
+
+
 def our_processes():
     """Process ids of live mdp_planner processes on this session's ROS domain, not ours."""
     domain = f"ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']}".encode()
@@ -53,8 +61,7 @@ def our_processes():
         if not entry.name.isdigit() or int(entry.name) == os.getpid():
             continue
         try:
-            stat = (entry / 'stat').read_text()
-            if stat.rsplit(')', 1)[1].split()[0] == 'Z':
+            if process_state(entry.name) == 'Z':
                 continue    # dead, not yet reaped
             cmdline = (entry / 'cmdline').read_bytes()
             environ = (entry / 'environ').read_bytes().split(b'\0')

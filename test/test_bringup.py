@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 import yaml
-from conftest import DEFAULT_MAP, MAPS, PARAMS, ROOT
+from conftest import DEFAULT_MAP, MAPS, PARAMS, ROOT, process_state
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from rcl_interfaces.srv import GetParameters
 from rclpy.parameter import parameter_value_to_python
@@ -233,10 +233,9 @@ def test_node_processes_die_with_a_killed_stack():
     deadline = time.monotonic() + 5.0
     while time.monotonic() < deadline:
         try:
-            state = open(f'/proc/{child}/stat').read().rsplit(')', 1)[1].split()[0]
+            if process_state(child) == 'Z':      # dead, waiting for init to reap it
+                break
         except FileNotFoundError:
-            break
-        if state == 'Z':                         # dead, waiting for init to reap it
             break
         time.sleep(0.05)
     else:

@@ -604,14 +604,21 @@ def test_start_fallbacks_and_grid_mode_without_roadmap(ros, executor):
     check_plan(msg, inflated, (1.5, 2.0), (4.5, 1.0), 0.0)
 
 
-def test_a_goal_waits_for_the_keepout_mask_of_a_publisher_already_there(ros, executor):
-    # In a stack of processes the planner can match map and roadmap before keepout_mask:
-    # a goal then must not be planned straight through the keepout zone.
+def map_but_no_keepout_mask(ros, executor):
+    """A grid-mode planner with room_map and the robot at (1, 1); its keepout_mask
+    publisher (the harness's) has sent nothing. Returns (harness, grid)."""
     h = Harness(ros, executor, graph='grid', smoothing='shortcut')
     grid = room_map()
     h.map_pub.publish(grid_to_msg(grid, 'map', h.stamp()))
     assert spin_until(executor, lambda: h.planner.planner.grid is not None)
     h.set_odom(1.0, 1.0)
+    return h, grid
+
+
+def test_a_goal_waits_for_the_keepout_mask_of_a_publisher_already_there(ros, executor):
+    # In a stack of processes the planner can match map and roadmap before keepout_mask:
+    # a goal then must not be planned straight through the keepout zone.
+    h, grid = map_but_no_keepout_mask(ros, executor)
     h.send_goal(2.5, 1.0)
     assert h.quiet_for(0.5)                # held: a mask publisher exists
     mask = np.zeros_like(grid.data)
@@ -625,11 +632,7 @@ def test_a_goal_waits_for_the_keepout_mask_of_a_publisher_already_there(ros, exe
 
 def test_a_keepout_publisher_that_never_sends_holds_goals_once(ros, executor):
     # Held for KEEPOUT_WAIT, not forever, and only the first goal.
-    h2 = Harness(ros, executor, graph='grid', smoothing='shortcut')
-    grid = room_map()
-    h2.map_pub.publish(grid_to_msg(grid, 'map', h2.stamp()))
-    assert spin_until(executor, lambda: h2.planner.planner.grid is not None)
-    h2.set_odom(1.0, 1.0)
+    h2, _ = map_but_no_keepout_mask(ros, executor)
     h2.send_goal(2.5, 1.0)
     assert h2.wait_plan(ends_at(2.5, 1.0), timeout=KEEPOUT_WAIT + 5.0) is not None
     h2.send_goal(2.0, 1.0)
