@@ -142,6 +142,23 @@ def test_compute_path_to_pose_occupied_ends_and_a_sealed_goal(room):
     check_plan(result.path, inflated, (1.0, 1.0), (4.5, 1.0), 0.0)
 
 
+def test_a_plan_from_the_robot_pose_waits_for_the_map_and_the_pose(ros, executor):
+    # A client asking as soon as the planner is up (another process's map and odometry not
+    # matched yet) gets a plan from the robot's pose, not from the start parameter.
+    grid = room_map()
+    h = Harness(ros, executor, start=[4.5, 3.0, 0.0], map_wait=30.0)
+    client = Planner(h)
+    handle = client.send(h.pose(4.5, 1.0))
+    future = handle.get_result_async()
+    assert not spin_until(executor, future.done, timeout=0.3), 'planned before the map'
+    h.publish_world(grid)
+    h.set_odom(1.0, 1.0)
+    assert spin_until(executor, future.done, timeout=10.0)
+    assert future.result().status == GoalStatus.STATUS_SUCCEEDED, future.result().result
+    check_plan(future.result().result.path, grid.inflate(RADIUS), (1.0, 1.0), (4.5, 1.0),
+               0.0)
+
+
 def test_compute_path_to_pose_timeout_and_cancel(room):
     h, inflated = room
     client = Planner(h)

@@ -736,10 +736,24 @@ def test_get_plan_from_an_independent_client(ros, executor, depot_world):
     check_plan(h.get_plan(h.pose(*start), h.pose(*goal)), inflated, start, goal, 0.0)
 
 
+def test_get_plan_waits_for_a_map_that_comes_within_map_wait(ros, executor):
+    h = Harness(ros, executor, goal_tolerance=0.1, map_wait=30.0)
+    assert spin_until(executor, h.plan_client.service_is_ready)
+    future = h.plan_client.call_async(GetPlan.Request(start=h.pose(1.0, 1.0),
+                                                      goal=h.pose(4.0, 1.0)))
+    assert not spin_until(executor, future.done, timeout=1.0), 'answered before the map'
+    grid = room_map()
+    h.publish_world(grid, build_prm(grid, 600, k=10, robot_radius=RADIUS, seed=1))
+    assert spin_until(executor, future.done, timeout=10.0)
+    check_plan(future.result().plan, grid.inflate(RADIUS), (1.0, 1.0), (4.0, 1.0), 0.0)
+
+
 def test_get_plan_before_a_map_and_while_goals_stream(ros, executor):
-    h = Harness(ros, executor, goal_tolerance=0.1)
+    h = Harness(ros, executor, goal_tolerance=0.1, map_wait=0.5)
     seen = len(h.log.records)
+    t0 = time.monotonic()
     assert len(h.get_plan(h.pose(1.0, 1.0), h.pose(4.0, 1.0)).poses) == 0
+    assert time.monotonic() - t0 >= 0.5    # it waited map_wait for a map
     assert any('no map' in m for m in h.log.texts(seen))
     grid = room_map()
     h.publish_world(grid, build_prm(grid, 600, k=10, robot_radius=RADIUS, seed=1))

@@ -1,9 +1,11 @@
 """The stack's monitor: sends the goal, drops blockers, and records a run of the whole stack.
 
 It is the tester/user side of the stack: it waits until the map, the roadmap and the
-robot's map-frame pose are there, publishes ``goal_pose``, optionally places blockers on
-the first plan (``blockers``, geometry_msgs/PoseArray, read by sim_node), and records every
-plan, route and pose (sim time), and the walkers' poses (``walker_poses``), into a
+robot's map-frame pose are there and the planner has the map (it answers a ``get_plan``
+for the goal, what nav2_simple_commander's waitUntilNav2Active is for), publishes
+``goal_pose``, optionally places blockers on the first plan (``blockers``,
+geometry_msgs/PoseArray, read by sim_node), and records every plan, route and pose (sim
+time), and the walkers' poses (``walker_poses``), into a
 :class:`~mdp_planner.tools.record.RunRecord`. The poses are map-frame, as every node gets
 them (:class:`~mdp_planner.nodes.localization.MapPose`: TF or ``amcl_pose``, moved on with
 each ``odom``); speeds come from ``odom``.
@@ -21,9 +23,12 @@ import time
 from geometry_msgs.msg import Pose, PoseArray, PoseStamped
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry, Path
+from nav_msgs.srv import GetPlan
 from rcl_interfaces.msg import Log
+from rclpy.action import ActionClient
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
 from std_msgs.msg import UInt32
 from visualization_msgs.msg import MarkerArray
 
@@ -37,9 +42,16 @@ from mdp_planner.nodes.validation import DropLog, check_frame
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
 from mdp_planner.tools.record import RunRecord
 
+try:
+    from nav2_msgs.action import ComputePathToPose
+except ImportError:  # a pip-only set-up whose interface build failed: get_plan instead
+    ComputePathToPose = None
+
 STOPPED_SPEED = 0.02  # [m/s, rad/s] below this the robot counts as at rest
 ETA_WINDOW = 5.0  # [s] sim time over which the progress line averages the speed
 REASON_WAIT = 2.0  # [s wall] after an empty plan, how long the planner's logged reason may lag
+# [s wall] the readiness probe's longest wait: planner_node's map_wait (5 s) and some slack
+PROBE_WAIT = 10.0
 # Lines logged from now on only: an error from an earlier run is no reason for this one.
 ROSOUT_NEW = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 
@@ -88,6 +100,8 @@ class StackMonitor(Node):
         self.have_map = False
         self.pose = None
         self.goal_sent = False
+        self._probe = None          # the get_plan Future of the readiness probe
+        self._probe_since = None    # [s wall] when the stack was ready but for the planner
         self.done = threading.Event()
         self.failure = ''           # why the run ended without success, once it has
         self.planner_logger = logger_name(self.get_namespace(), planner_name)
@@ -96,6 +110,9 @@ class StackMonitor(Node):
         self.last_progress = ''
         self.goal_pub = self.create_publisher(PoseStamped, 'goal_pose', RELIABLE)
         self.blocker_pub = self.create_publisher(PoseArray, 'blockers', RELIABLE)
+        self.plan_client = self.create_client(GetPlan, 'get_plan')
+        self.path_client = None if ComputePathToPose is None else ActionClient(
+            self, ComputePathToPose, 'compute_path_to_pose')
         self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
         self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED)
         self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
@@ -217,11 +234,63 @@ class StackMonitor(Node):
         if not self.goal_sent:
             ready = (self.have_map and self.pose is not None and self.record.roadmap is not None
                      and not self.missing_goal_listeners())
-            if ready:
+            if ready and self.planner_ready():
                 self.send_goal()
             return
         self._check_rejection()
         self.last_progress = self.progress_line()
+
+    def planner_ready(self) -> bool:
+        """True once planner_node answered a plan for the goal (or PROBE_WAIT passed).
+
+        With a process per node the planner can match map_node's latched map, or the
+        robot's pose, seconds after every other node is up (DDS discovery); a goal sent
+        before then waits, and drive times would count that start-up. The probe is
+        ``compute_path_to_pose`` from the robot's pose (``get_plan`` from ours where
+        nav2_msgs is missing), which planner_node holds until it has both. Whatever the
+        answer is, the goal goes out next: one the planner rejects is rejected with its
+        reason.
+        """
+        now = time.monotonic()
+        if self._probe_since is None:
+            self._probe_since = now
+        if now - self._probe_since > PROBE_WAIT:
+            self.get_logger().warning(f'the planner gave no plan in {PROBE_WAIT:.0f} s: '
+                                      'sending the goal anyway')
+            return True
+        if self._probe is None:
+            self._probe = self._send_probe()
+            return False
+        return self._probe.done()
+
+    def _send_probe(self):
+        """Ask for a plan to the goal; the Future of the answer (None: server not up yet)."""
+        goal = PoseStamped()
+        goal.header.frame_id = self.params['frame_id']
+        gx, gy, _ = self.record.goal
+        goal.pose.position.x, goal.pose.position.y = float(gx), float(gy)
+        if self.path_client is not None:
+            if not self.path_client.server_is_ready():
+                return None
+            future = self.path_client.send_goal_async(ComputePathToPose.Goal(goal=goal))
+            result = Future()
+
+            def accepted(done):
+                handle = done.result()
+                if handle is None or not handle.accepted:
+                    result.set_result(None)
+                else:
+                    handle.get_result_async().add_done_callback(
+                        lambda r: result.set_result(r.result()))
+            future.add_done_callback(accepted)
+            return result
+        if not self.plan_client.service_is_ready():
+            return None
+        request = GetPlan.Request(goal=goal)
+        request.start.header.frame_id = goal.header.frame_id
+        with self.lock:
+            request.start.pose.position.x, request.start.pose.position.y = self.pose[:2]
+        return self.plan_client.call_async(request)
 
     def missing_goal_listeners(self) -> set:
         """Names of the nodes that must hear the goal but do not subscribe ``goal_pose`` yet."""
@@ -286,7 +355,7 @@ class StackMonitor(Node):
             if self.pose is None:
                 return 'waiting for the map-frame pose'
             if not self.goal_sent:
-                return f't={self.record.sim_time:7.2f} s  waiting for the map and roadmap'
+                return f't={self.record.sim_time:7.2f} s  waiting for the map, roadmap and planner'
             to_go = self.distance_to_go()
             speed = self.recent_speed()
             if self.record.success:

@@ -116,6 +116,9 @@ PARAMS = [
           'no map-frame robot pose and no initialpose has arrived', check=_check_start),
     Param('planning_timeout', 5.0, 'compute_path_to_pose: a goal with no plan after this long '
           '[s, wall clock] ends with error code TIMEOUT', low=0.01, high=3600.0),
+    Param('map_wait', 5.0, 'get_plan / compute_path_to_pose before the first map: the '
+          'request waits this long [s, wall clock] for it (as Nav2\'s planner server waits '
+          'for its costmap), then is answered with an empty plan', low=0.0, high=3600.0),
     Param('planner_ids', ['GridBased'], 'compute_path_to_pose: planner_id values answered '
           '(an empty planner_id always is; any other is INVALID_PLANNER, as in Nav2). '
           "GridBased is the id Nav2's default behaviour trees ask for",
@@ -166,6 +169,7 @@ class PlanRequest:
     deadline: float = math.inf
     source: str = 'get_plan'
     future: Future = field(default_factory=Future)
+    received: float = field(default_factory=time.monotonic)  # [s wall]
 
 
 @dataclass
@@ -214,7 +218,9 @@ class PlannerNode(ManagedNode):
 
     ``get_plan`` plans from the request's start to its goal without touching ``plan``;
     ``compute_path_to_pose`` does the same through :meth:`request_plan` with Nav2's result
-    (path, planning_time, error_code, error_msg), ``planning_timeout`` and cancel.
+    (path, planning_time, error_code, error_msg), ``planning_timeout`` and cancel. A
+    request made before the first map waits up to ``map_wait`` for it (and one from the
+    robot's pose, for that pose as a goal does).
     ``~/clear_goal`` forgets the current goal (no replan of it on a new map) and publishes
     an empty plan: the way to stop a goal given on ``goal_pose``.
     """
@@ -241,6 +247,7 @@ class PlannerNode(ManagedNode):
         self._goal_taken = 0        # goals the worker has seen
         self._goal_waiting = False  # the current goal waits for a map or a robot pose
         self._requests = []         # queued PlanRequests, answered first come first served
+        self._held = []             # requests that came before the map, waiting for it
         self._clears = []           # clear_goal Futures the worker has not answered yet
         self._actions = {}          # compute_path_to_pose goal id -> its request's Future
         self._replan = False
@@ -348,8 +355,7 @@ class PlannerNode(ManagedNode):
             return
         if not self._pose_seen and self.localization.pose() is not None:
             self._pose_seen = True
-            if self._goal is not None:
-                self._post(_replan=True)  # a goal held for the robot's pose
+            self._post(_replan=True)  # a goal or a request held for the robot's pose
 
     def initialpose_callback(self, msg):
         """Remember an RViz initial pose as the start (used while no robot pose is known)."""
@@ -521,8 +527,9 @@ class PlannerNode(ManagedNode):
         while True:
             with self._cond:
                 while not (self._stop or self._inbox or self._requests or self._replan
-                           or self._clears or self._goal_seq != self._goal_taken):
-                    self._cond.wait()
+                           or self._clears or self._goal_seq != self._goal_taken
+                           or self._held_due() <= 0.0):
+                    self._cond.wait(self._held_due() if self._held else None)
                 if self._stop:
                     break
                 inbox, self._inbox = self._inbox, {}
@@ -541,8 +548,12 @@ class PlannerNode(ManagedNode):
             except Exception as exc:  # the worker must survive anything
                 self.get_logger().error(f'preparing the map failed: {type(exc).__name__}: '
                                         f'{exc}')
-            for request in requests:
-                self._answer(request)
+            held, self._held = self._held, []
+            for request in held + requests:
+                if time.monotonic() < self._hold_until(request):
+                    self._held.append(request)
+                else:
+                    self._answer(request)
             if clears:
                 self._clear(clears)
             if goal is not None and (fresh or replan):
@@ -553,13 +564,32 @@ class PlannerNode(ManagedNode):
                     self.get_logger().error(f'planning failed: {type(exc).__name__}: {exc}')
                     self._publish(np.zeros((0, 2)), None, force=fresh > 0)
         with self._cond:
-            requests, self._requests = self._requests, []
+            requests, self._requests = self._held + self._requests, []
             clears, self._clears = self._clears, []
         for request in requests:
             request.future.set_result(PlanOutcome(self._path(()), code='unknown',
                                                   error='planner_node is shutting down'))
         for future in clears:
             future.set_result('planner_node is shutting down')
+
+    def _hold_until(self, request: PlanRequest) -> float:
+        """[s wall] Until when ``request`` waits: for a map, or for the robot's pose.
+
+        A request from the robot's pose (``start`` None) made in the first START_GRACE
+        after start-up waits for that pose, as a goal does. -inf: answer it now.
+        """
+        if self.planner.grid is None:
+            return min(request.deadline, request.received + self.params['map_wait'])
+        if (request.start is None and self.localization.pose() is None
+                and self._initial is None):
+            return min(request.deadline, self._started + START_GRACE)
+        return -math.inf
+
+    def _held_due(self) -> float:
+        """[s] Until the first held request must be answered (inf when none is held)."""
+        if not self._held:
+            return math.inf
+        return min(map(self._hold_until, self._held)) - time.monotonic()
 
     def _clear(self, futures):
         """Answer clear_goal calls: the goal is gone (taken in the callback); empty plan."""

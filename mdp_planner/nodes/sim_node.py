@@ -28,6 +28,7 @@ import numpy as np
 from geometry_msgs.msg import Pose, PoseArray, PoseWithCovarianceStamped, TransformStamped, Twist
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
 from rosgraph_msgs.msg import Clock
@@ -239,7 +240,7 @@ class SimNode(ManagedNode):
         self.create_service(Empty, 'reset', self.reset_callback)
         self._load_yaml()
         self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name='sim', daemon=True)
+        self._thread = threading.Thread(target=self._run_until_shutdown, name='sim', daemon=True)
         self._thread.start()
 
     def activate(self):
@@ -453,6 +454,14 @@ class SimNode(ManagedNode):
                 self._fix_now = True  # the wheels did not see the move: localisation did
                 self.get_logger().info(f'reset to {self.params["start_pose"]}')
         return world
+
+    def _run_until_shutdown(self):
+        try:
+            self._run()
+        except RCLError:
+            if self.context.ok():
+                raise
+            # Ctrl-C or a killed stack: the context went away under a publish. Nothing to say.
 
     def _run(self):
         next_pub = {'odom': 0, 'scan': 0, 'clock': 0, 'collisions': 0}
