@@ -103,3 +103,28 @@ def test_cpu_shares_over_a_window():
     with pytest.raises(RuntimeError):
         sampler.shares(2.1, 2.4)
     assert cpu.cpu_seconds(2 ** 22 + 7) is None   # above pid_max: no such process
+
+
+def test_soak_growth_is_the_slope_after_warm_up_per_sim_hour():
+    import soak
+    # 10 MB in the warm-up, then 2 MB per sim hour: only the slope after WARM_UP counts.
+    t = np.arange(0.0, 3600.0, 10.0)
+    memory = [{'sim_s': s, 'planner_node': 100.0 + (10.0 if s >= soak.WARM_UP else s / 30.0)
+               + 2.0 * s / 3600.0} for s in t]
+    assert soak.growth(memory)['planner_node'] == pytest.approx(2.0, abs=1e-6)
+    assert soak.growth(memory[:20]) == {}   # nothing after the warm-up to fit
+
+
+def test_soak_table_reports_every_part():
+    import soak
+    results = {'planner': {'rate_hz': 20.0, 'minutes': 5, 'goals': 6000, 'answered': 5990,
+                           'superseded': 7, 'lost': 3, 'empty_plans': 0, 'p50_ms': 9.0,
+                           'p99_ms': 14.0, 'max_ms': 40.0,
+                           'memory_mb': [{'t': 0, 'map_node': 1.0, 'planner_node': 2.0}]},
+               'stack': {'sim_minutes': 60, 'drives': [
+                   {'success': True, 'drive_s': 12.0, 'collisions_total': 0,
+                    'end_sim_s': 3601.0}], 'memory_mb': [{'sim_s': 0.0, 'sim_node': 5.0}],
+                   'growth_mb_per_h': {}}}
+    text = soak.table(results)
+    assert '5990 / 7 / 3' in text and '9.0 / 14.0 / 40.0' in text
+    assert '| goals / arrived | 1 / 1 |' in text and 'sim_node memory' in text

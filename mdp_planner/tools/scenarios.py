@@ -8,6 +8,17 @@ from scipy import ndimage
 from mdp_planner.core.occupancy import OccupancyGrid
 
 
+def _candidates(grid, robot_radius, min_clearance, allow_unknown):
+    """Flat indices of the cells a pose may be drawn from, and the free space's labels."""
+    clear = grid.clearance(allow_unknown) > max(min_clearance, robot_radius)
+    labels, _ = ndimage.label(grid.inflate(robot_radius, allow_unknown)
+                              .free_mask(allow_unknown))
+    cells = np.flatnonzero(clear.ravel() & (labels.ravel() > 0))
+    if len(cells) == 0:
+        raise ValueError('no cell has the required clearance')
+    return cells, labels
+
+
 def sample_start_goal(grid: OccupancyGrid, n_pairs: int, seed: int = 0,
                       robot_radius: float = 0.2, min_clearance: float = 0.35,
                       min_distance: float = 2.0, max_distance: float = 5.0,
@@ -19,12 +30,7 @@ def sample_start_goal(grid: OccupancyGrid, n_pairs: int, seed: int = 0,
     ``min_distance``..``max_distance`` [m] apart (straight line). Raises ValueError when
     the map has no such pair.
     """
-    clear = grid.clearance(allow_unknown) > max(min_clearance, robot_radius)
-    labels, count = ndimage.label(grid.inflate(robot_radius, allow_unknown)
-                                  .free_mask(allow_unknown))
-    cells = np.flatnonzero(clear.ravel() & (labels.ravel() > 0))
-    if len(cells) == 0:
-        raise ValueError('no cell has the required clearance')
+    cells, labels = _candidates(grid, robot_radius, min_clearance, allow_unknown)
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(200 * n_pairs):
@@ -39,3 +45,48 @@ def sample_start_goal(grid: OccupancyGrid, n_pairs: int, seed: int = 0,
             if len(out) == n_pairs:
                 return np.round(np.array(out), 3)
     raise ValueError(f'found only {len(out)} of {n_pairs} start/goal pairs')
+
+
+def _largest_component_points(grid, robot_radius, min_clearance, allow_unknown):
+    """(N, 2) centres [m] of the candidate cells in the largest free component."""
+    cells, labels = _candidates(grid, robot_radius, min_clearance, allow_unknown)
+    cell_labels = labels.flat[cells]
+    cells = cells[cell_labels == np.bincount(cell_labels).argmax()]
+    return grid.cell_to_world(np.stack([cells % grid.width, cells // grid.width], axis=1))
+
+
+def sample_poses(grid: OccupancyGrid, n: int, seed: int = 0, robot_radius: float = 0.2,
+                 min_clearance: float = 0.35, allow_unknown: bool = False) -> np.ndarray:
+    """Return ``(n, 3)`` poses ``[x, y, yaw]`` (m, rad), each reachable from every other.
+
+    All lie in the largest 4-connected component of the free space inflated by
+    ``robot_radius``, at least ``min_clearance`` [m] from any blocked cell.
+    """
+    points = _largest_component_points(grid, robot_radius, min_clearance, allow_unknown)
+    rng = np.random.default_rng(seed)
+    xy = points[rng.integers(0, len(points), n)]
+    return np.round(np.hstack([xy, rng.uniform(-np.pi, np.pi, (n, 1))]), 3)
+
+
+def sample_tour(grid: OccupancyGrid, n_goals: int, seed: int = 0, robot_radius: float = 0.2,
+                min_clearance: float = 0.35, min_distance: float = 2.0,
+                max_distance: float = 5.0, allow_unknown: bool = False) -> np.ndarray:
+    """Return ``(n_goals + 1, 3)`` poses ``[x, y, yaw]`` (m, rad): a start, then goals.
+
+    A robot driving from each pose to the next: every pose lies where
+    :func:`sample_poses` draws them, ``min_distance``..``max_distance`` [m] (straight
+    line) from the pose before it.
+    """
+    points = _largest_component_points(grid, robot_radius, min_clearance, allow_unknown)
+    rng = np.random.default_rng(seed)
+    here = points[rng.integers(len(points))]
+    out = [here]
+    for _ in range(n_goals):
+        d = np.linalg.norm(points - here, axis=1)
+        near = np.flatnonzero((d >= min_distance) & (d <= max_distance))
+        if len(near) == 0:
+            raise ValueError(f'no pose {min_distance}..{max_distance} m from {here.tolist()}')
+        here = points[near[rng.integers(len(near))]]
+        out.append(here)
+    yaw = rng.uniform(-np.pi, np.pi, (len(out), 1))
+    return np.round(np.hstack([np.array(out), yaw]), 3)
