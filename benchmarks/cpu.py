@@ -10,6 +10,11 @@ sampled twice a second; its share is CPU seconds over wall seconds (100 % = one 
   1 are wall seconds; a sim that lags ends the window early, still inside the drive).
 - Idle: ``stack --serve`` (no goal), from ``--settle`` seconds after the roadmap is
   published, for ``--idle`` seconds.
+- Floor (``--floor``): what one sim-time node costs doing nothing but take messages: a
+  bare rclpy node (``use_sim_time``, one ``odom`` subscription, an empty callback) in its
+  own process, spun by rclpy's SingleThreadedExecutor and by its experimental
+  EventsExecutor, while another process publishes ``/clock`` and ``odom`` at 20 and
+  50 Hz, as sim_node does.
 
 Prints a table (node, driving %, idle % per map) and writes benchmarks/results/cpu.json
 (cpu_quick.json with --quick).
@@ -180,6 +185,63 @@ def measure_idle(map_path, settle, idle) -> dict:
     return sampler.shares(t0, t0 + idle + SAMPLE_PERIOD)
 
 
+def floor_child(role: str, rate: float, executor: str = 'single') -> None:
+    """``--floor-child``: publish /clock and odom at ``rate`` [Hz], or take them, forever."""
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.parameter import Parameter
+    from rosgraph_msgs.msg import Clock
+    rclpy.init()
+    if role == 'pub':
+        node = rclpy.create_node('cpu_floor_pub')
+        clock_pub = node.create_publisher(Clock, '/clock', 10)
+        odom_pub = node.create_publisher(Odometry, 'odom', 10)
+        t0, ns, step = time.monotonic(), 0, int(1e9 / rate)
+        while True:
+            ns += step
+            msg = Clock()
+            msg.clock.sec, msg.clock.nanosec = divmod(ns, 10**9)
+            clock_pub.publish(msg)
+            odom_pub.publish(Odometry())
+            time.sleep(max(0.0, t0 + ns * 1e-9 - time.monotonic()))
+    node = rclpy.create_node('cpu_floor_sub', parameter_overrides=[
+        Parameter('use_sim_time', value=True)])
+    node.create_subscription(Odometry, 'odom', lambda msg: None, 10)
+    if executor == 'events':
+        from rclpy.experimental import EventsExecutor
+        spinner = EventsExecutor()
+    else:
+        from rclpy.executors import SingleThreadedExecutor
+        spinner = SingleThreadedExecutor()
+    spinner.add_node(node)
+    spinner.spin()
+
+
+def measure_floor(window: float = 10.0, settle: float = 4.0) -> dict:
+    """{f'{executor} at {rate} Hz': CPU % of one core} of the bare node (``--floor``)."""
+    me = [sys.executable, __file__, '--floor-child']
+    out = {}
+    for rate in (20.0, 50.0):
+        pub = subprocess.Popen(me + ['pub', str(rate)], start_new_session=True)
+        try:
+            for executor in ('single', 'events'):
+                sub = subprocess.Popen(me + ['sub', str(rate), executor],
+                                       start_new_session=True)
+                try:
+                    time.sleep(settle)
+                    c0, t0 = cpu_seconds(sub.pid), time.monotonic()
+                    time.sleep(window)
+                    c1, t1 = cpu_seconds(sub.pid), time.monotonic()
+                finally:
+                    sub.kill()
+                    sub.wait()
+                out[f'{executor} at {rate:g} Hz'] = 100.0 * (c1 - c0) / (t1 - t0)
+        finally:
+            pub.kill()
+            pub.wait()
+    return out
+
+
 def with_sums(shares) -> dict:
     """``shares`` plus the navigation nodes' sum and the sum of every process."""
     out = dict(shares)
@@ -200,6 +262,10 @@ def table(results) -> str:
     lines.append('| window [s wall] | ' + ' | '.join(
         f"{results['maps'][m][phase]['window_s']:.1f}"
         for m in maps for phase in ('driving', 'idle')) + ' |')
+    if 'floor' in results:
+        lines += ['', '| one bare sim-time node (clock + odom, empty callback) '
+                  '| CPU % of one core |', '|---|---|']
+        lines += [f'| {k} | {v:.1f} |' for k, v in results['floor'].items()]
     lines.append(f"\ntarget: navigation nodes together <= {TARGET['driving']:g} % driving, "
                  f"<= {TARGET['idle']:g} % idle (tb3_sandbox)")
     return '\n'.join(lines)
@@ -215,11 +281,25 @@ def main():
     p.add_argument('--settle', type=float, default=5.0,
                    help='wait after the roadmap before the idle window [s]')
     p.add_argument('--seed', type=int, default=0, help='seed of the start/goal pair')
+    p.add_argument('--floor', action='store_true',
+                   help='only measure one bare sim-time node (the per-message floor), '
+                   'added to the saved results')
     p.add_argument('--report', action='store_true', help='print the saved table (no runs)')
+    p.add_argument('--floor-child', nargs='+', help=argparse.SUPPRESS)
     args = p.parse_args()
+    if args.floor_child:
+        role, rate, *executor = args.floor_child
+        return floor_child(role, float(rate), *executor)
     out = ROOT / 'benchmarks' / 'results' / ('cpu_quick.json' if args.quick else 'cpu.json')
     if args.report:
         print(table(json.loads(out.read_text())))
+        return
+    if args.floor:
+        bench_environment()
+        results = json.loads(out.read_text())
+        results['floor'] = measure_floor()
+        out.write_text(json.dumps(results, indent=1))
+        print(table(results))
         return
     default_maps = ['tb3_sandbox'] if args.quick else ['tb3_sandbox', 'warehouse']
     idle = args.idle or (10.0 if args.quick else 30.0)

@@ -611,6 +611,11 @@ def main():
     res = {'quick': args.quick, 'config': {k: (v if not isinstance(v, dict) else
                                                {str(a): b for a, b in v.items()})
                                            for k, v in cfg.items()}}
+    if set(args.parts) != set(parts) and args.out.exists():
+        # Some parts only: the others keep their saved results (of the same configuration).
+        saved = json.loads(args.out.read_text())
+        if saved.get('quick') == args.quick:
+            res = {**saved, **res}
     for name in args.parts:
         res[name] = parts[name](cfg)
     print_tables(res)

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-BENCHMARKS = ['prm', 'planner', 'decision', 'sim', 'td3', 'stack', 'cpu']
+BENCHMARKS = ['prm', 'planner', 'decision', 'sim', 'td3', 'stack', 'cpu', 'soak', 'fuzz']
 START, END = '<!-- benchmarks:start -->', '<!-- benchmarks:end -->'
 
 
