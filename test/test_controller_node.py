@@ -215,6 +215,37 @@ def test_a_controller_matched_late_gets_the_route_in_force(ros, executor):
                       and np.allclose(ctrl._tracker.goal, [0.0, -2.0]))
 
 
+def test_after_an_empty_plan_a_route_heard_before_its_plan_is_followed(ros, executor):
+    # Plan and route come from two nodes on two topics: the route for a new plan can be
+    # taken first. One made before the empty plan (the cleared goal's) stays ignored.
+    ctrl = make_controller(executor, sim_time=False, controller_type='pure_pursuit')
+    probe = Probe(executor)
+    stale = probe.path([[0.0, 0.0], [0.0, -2.0]])
+    probe.send_route([[0.0, 0.0], [0.0, -2.0]])
+    assert spin_until(executor, lambda: ctrl._tracker is not None)
+    probe.plan_pub.publish(probe.path([]))             # the goal is cleared
+    assert spin_until(executor, lambda: ctrl._tracker is None)
+    probe.route_pub.publish(stale)                      # late: the cleared goal's route
+    plan = probe.path([[0.0, 0.0], [2.0, 0.0]])
+    route = probe.path([[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]])   # made after the plan
+    probe.route_pub.publish(route)
+    spin_until(executor, lambda: False, timeout=0.3)
+    assert ctrl._tracker is None, 'a route followed while the plan is empty'
+    probe.plan_pub.publish(plan)
+    assert spin_until(executor, lambda: ctrl._tracker is not None)
+    assert np.allclose(ctrl._tracker.points, [[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]])
+    # A route made before the plan it meets is not that plan's.
+    probe.plan_pub.publish(probe.path([]))
+    assert spin_until(executor, lambda: ctrl._tracker is None)
+    older = probe.path([[0.0, 0.0], [0.0, 2.0]])
+    newer_plan = probe.path([[0.0, 0.0], [-2.0, 0.0]])
+    probe.route_pub.publish(older)
+    spin_until(executor, lambda: False, timeout=0.3)
+    probe.plan_pub.publish(newer_plan)
+    spin_until(executor, lambda: False, timeout=0.3)
+    assert ctrl._tracker is None or not np.allclose(ctrl._tracker.goal, [0.0, 2.0])
+
+
 def test_safety_distance_stops_forward_motion(ros, executor):
     ctrl = make_controller(executor, sim_time=False, controller_type='pure_pursuit',
                            safety_distance=0.3)

@@ -48,6 +48,10 @@ WATCHDOG_PERIOD = 0.25       # [s wall] how often the wall-clock watchdog looks
 WATCHDOG_MIN_SILENCE = 1.0   # [s wall] odometry silence that always stops the robot
 
 
+def _stamp_ns(msg) -> int:
+    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+
 class ControllerNode(ManagedNode):
     """Local controller: route + odom + scan in, cmd_vel out at a fixed rate."""
 
@@ -107,6 +111,7 @@ class ControllerNode(ManagedNode):
         self._binner = None
         self._route_seen = False
         self._no_goal = False      # the latest plan was empty: routes wait for a new one
+        self._held_route = None    # the route that came while _no_goal held
         self._tracker: Optional[PathTracker] = None
         self._pursuit = self._make_pursuit()
         self._stopped = True  # the last published command was zero (or none yet)
@@ -234,14 +239,21 @@ class ControllerNode(ManagedNode):
     def route_callback(self, msg: Path):
         self._route_seen = True
         if self._no_goal and msg.poses:
-            return  # decision_node's route for the goal the empty plan took away
+            # decision_node's route for the goal the empty plan took away, or the route for
+            # the next plan, heard first (two topics, any order): the plan decides which.
+            self._held_route = msg
+            return
         self._set_path(msg, 'route')
 
     def plan_callback(self, msg: Path):
         # With decision_node up the robot follows its routes, but an empty plan (the goal
         # was cleared, or none is reachable) stops it at once, not one route later.
+        held, self._held_route = self._held_route, None
         if check_path(msg, self.params['frame_id']) is None:
             self._no_goal = not msg.poses
+            if msg.poses and held is not None and _stamp_ns(held) >= _stamp_ns(msg):
+                self._set_path(held, 'route')   # made after this plan: it is this plan's
+                return
         if not self._route_seen or self._no_goal:
             self._set_path(msg, 'plan')
 
