@@ -2,6 +2,7 @@
 
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from test_frames import pose_message
 from visualization_msgs.msg import MarkerArray
 
 from mdp_planner.nodes.conversions import msg_to_points, path_to_msg, roadmap_to_markers
+from mdp_planner.nodes.decision_node import MARKER_PERIOD, MARKER_TOLERANCE
 from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
 
 
@@ -209,7 +211,7 @@ def test_edge_beliefs_mark_every_edge_and_redden_the_blocked_one(world):
     assert h.spin_until(reddened, timeout=5.0)
     colours = edge_colours(h.beliefs[-1])
     belief = h.decision.decider.beliefs.mean[h.decision.decider.edge_index(0, 1)]
-    assert colours[(0, 1)][1] == pytest.approx(belief, abs=1e-3)
+    assert colours[(0, 1)][1] == pytest.approx(belief, abs=MARKER_TOLERANCE + 1e-3)
     assert colours[(0, 1)][1] < 0.5
     for edge, (r, g) in colours.items():
         if edge != (0, 1):
@@ -217,6 +219,21 @@ def test_edge_beliefs_mark_every_edge_and_redden_the_blocked_one(world):
     assert h.spin_until(lambda: h.status[-1]['blocked_edges'] == [[0, 1]])
     # The sighting's scans fade (sighting_half_life 30 s) while the status is awaited.
     assert h.status[-1]['blocked_beliefs'] == [pytest.approx(belief, abs=0.01)]
+
+
+def test_unchanged_beliefs_are_not_sent_again(world):
+    # 80k points a message on warehouse: a latched listener already has the last one.
+    h = world
+    h.publish_odom(0.0, 0.0, 0.0)
+    assert h.spin_until(lambda: h.beliefs)
+    count = len(h.beliefs)
+    end = time.monotonic() + 3.0 * MARKER_PERIOD
+    while time.monotonic() < end:                       # the robot stands, nothing seen
+        h.publish_odom(0.0, 0.0, 0.0)
+        h.spin_until(lambda: False, timeout=0.1)
+    assert len(h.beliefs) == count
+    block_edge_0_1(h, 10)                               # a change is sent
+    assert h.spin_until(lambda: len(h.beliefs) > count, timeout=5.0)
 
 
 def test_a_switch_margin_set_at_run_time_takes_effect(world):

@@ -39,6 +39,7 @@ MAX_PENDING_SCANS = 50
 SCAN_POSE_WAIT = 0.5       # [s] a scan waits this long for odometry to reach its stamp
 WORKER_PERIOD = 0.5        # [s wall] the worker wakes at least this often (belief relaxation)
 MARKER_PERIOD = 1.0        # [s wall] edge_beliefs is published at most this often
+MARKER_TOLERANCE = 0.005   # edge_beliefs is not sent again for belief changes below this
 STATUS_PERIOD = 1.0        # [s wall] an unchanged decision_status is repeated this often
 
 
@@ -149,6 +150,8 @@ class DecisionNode(ManagedNode):
         self._route = None         # the last route decided, published again on activate
         self.last_status = {}
         self._last_marker = -math.inf
+        self._marker_beliefs = None     # the beliefs edge_beliefs last showed
+        self._marker_subscribers = 0
         self._last_status = -math.inf
         self.localization = MapPose(self, self.params, self.drops.drop)
         self.decider = Decider(DeciderSettings.from_dict(self.params.values))
@@ -343,14 +346,27 @@ class DecisionNode(ManagedNode):
                                            self.get_clock().now().to_msg()))
 
     def _publish_beliefs(self, frame):
+        """Send edge_beliefs when someone listens and it changed (or they are new).
+
+        On warehouse the message is 80k points and colours: built every second for nobody,
+        it cost the node CPU and grew its heap. Latched, so a listener has the last one.
+        """
         wall = time.monotonic()
         if wall - self._last_marker < MARKER_PERIOD:
             return
         self._last_marker = wall
+        subscribers = self.beliefs_pub.get_subscription_count()
+        newcomer = subscribers > self._marker_subscribers
+        self._marker_subscribers = subscribers
+        mean = self.decider.beliefs.mean
+        shown = self._marker_beliefs
+        if subscribers == 0 or not newcomer and shown is not None and shown.shape == mean.shape \
+                and np.allclose(mean, shown, rtol=0.0, atol=MARKER_TOLERANCE):
+            return
+        self._marker_beliefs = mean.copy()
         rm = self.decider.roadmap
         self.beliefs_pub.publish(edge_belief_markers(
-            rm.nodes, rm.edges, self.decider.beliefs.mean, frame,
-            self.get_clock().now().to_msg()))
+            rm.nodes, rm.edges, mean, frame, self.get_clock().now().to_msg()))
 
 
 def main(args=None):
