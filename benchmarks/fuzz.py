@@ -30,6 +30,7 @@ import tempfile
 import time
 import traceback
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path as FilePath
 
 import numpy as np
@@ -745,7 +746,10 @@ class ControllerTarget(Target):
         return check_twist(msg, p['max_linear_speed'] + 1e-9, p['max_angular_speed'] + 1e-9)
 
     def good(self, topic):
+        # A goal as the stack gives one: planner_node's plan, then decision_node's route. An
+        # empty plan (a case of the plan category) stops the robot until the next plan.
         route = path_to_msg(np.array([START, (START[0] + 2.0, START[1])]), 'map', now(self.io))
+        self.pubs['plan'].publish(route)
         self.pubs['route'].publish(route)
         count = len(self.cmds)
 
@@ -1145,11 +1149,43 @@ def child(name, examples, out):
     rclpy.try_shutdown()
 
 
+def run_child(name, examples, timeout, domain) -> dict:
+    """One node's campaign in a child process on ROS domain ``domain``; its stats."""
+    with tempfile.NamedTemporaryFile(suffix='.json', delete=False) as f:
+        out = f.name
+    t0 = time.monotonic()
+    cmd = [sys.executable, __file__, '--child', name, '--examples', str(examples),
+           '--child-out', out]
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
+    try:
+        proc = subprocess.run(cmd, timeout=timeout, capture_output=True, text=True, env=env)
+        status = proc.returncode
+    except subprocess.TimeoutExpired:
+        status = 'timeout'
+    try:
+        with open(out) as f:
+            stats = json.load(f)
+    except (OSError, ValueError):
+        tail = proc.stderr[-3000:] if status != 'timeout' else ''
+        stats = {'cases': {}, 'crash': {'process': 1}, 'hang': {'process': int(
+            status == 'timeout')}, 'wrong_output': {}, 'findings': [
+                {'category': 'process', 'kind': 'crash', 'detail': f'exit {status}: {tail}',
+                 'cases': []}]}
+    os.unlink(out)
+    stats['wall_s'] = time.monotonic() - t0
+    print(f'{name}: {sum(stats["cases"].values())} cases in {stats["wall_s"]:.0f} s',
+          file=sys.stderr, flush=True)
+    return stats
+
+
 def main():
     """Run every node campaign in a child process; print the table, write the JSON."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--cases', type=int, default=12_000,
                         help='generated cases in all (spread over the nodes)')
+    parser.add_argument('--quick', action='store_true', help='1,200 cases instead')
+    parser.add_argument('--jobs', type=int, default=1,
+                        help='node campaigns run side by side (each on a ROS domain of its own)')
     parser.add_argument('--nodes', nargs='*', default=list(TARGETS), choices=list(TARGETS))
     parser.add_argument('--timeout', type=float, default=3600.0,
                         help='wall seconds a node may take before it counts as hung')
@@ -1160,39 +1196,29 @@ def main():
     args = parser.parse_args()
     if args.child:
         return child(args.child, args.examples, args.child_out)
-    # ~2.6 cases per batch on average (lists of 1..5, floods count once).
-    per_node = max(1, round(args.cases / 2.6 / len(args.nodes)))
+    if args.quick:
+        args.cases = min(args.cases, 1200)
+        if args.out == str(RESULTS):
+            args.out = str(RESULTS.with_name('fuzz_quick.json'))
+    # ~2.1 cases per batch on average (lists of 1..5 or 1..3, floods count once; 2,395
+    # cases in 1,132 batches on 2026-12-16).
+    per_node = max(1, round(args.cases / 2.1 / len(args.nodes)))
     rows, results = [], {}
+    jobs = max(1, min(args.jobs, len(args.nodes)))
+    base = int(os.environ.get('ROS_DOMAIN_ID', '0'))
+    # Campaigns side by side each get a ROS domain of their own: their topics would meet.
+    domains = {name: (base + i) % 101 if jobs > 1 else base
+               for i, name in enumerate(args.nodes)}
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        done = dict(zip(args.nodes, pool.map(
+            lambda name: run_child(name, per_node, args.timeout, domains[name]), args.nodes)))
     for name in args.nodes:
-        with tempfile.NamedTemporaryFile(suffix='.json', delete=False) as f:
-            out = f.name
-        t0 = time.monotonic()
-        cmd = [sys.executable, __file__, '--child', name, '--examples', str(per_node),
-               '--child-out', out]
-        try:
-            proc = subprocess.run(cmd, timeout=args.timeout, capture_output=True, text=True)
-            status = proc.returncode
-        except subprocess.TimeoutExpired:
-            status = 'timeout'
-        try:
-            with open(out) as f:
-                stats = json.load(f)
-        except (OSError, ValueError):
-            tail = proc.stderr[-3000:] if status != 'timeout' else ''
-            stats = {'cases': {}, 'crash': {'process': 1}, 'hang': {'process': int(
-                status == 'timeout')}, 'wrong_output': {}, 'findings': [
-                    {'category': 'process', 'kind': 'crash', 'detail': f'exit {status}: {tail}',
-                     'cases': []}]}
-        os.unlink(out)
-        stats['wall_s'] = time.monotonic() - t0
-        results[name] = stats
+        stats = results[name] = done[name]
         cats = sorted(set(stats['cases']) | set(stats['crash']) | set(stats['hang'])
                       | set(stats['wrong_output']))
         for cat in cats:
             rows.append((name, cat, stats['cases'].get(cat, 0), stats['crash'].get(cat, 0),
                          stats['hang'].get(cat, 0), stats['wrong_output'].get(cat, 0)))
-        print(f'{name}: {sum(stats["cases"].values())} cases in {stats["wall_s"]:.0f} s',
-              file=sys.stderr)
     print(f'\n{"node":16} {"category":26} {"cases":>7} {"crashes":>8} {"hangs":>6} '
           f'{"wrong":>6}')
     for row in rows:
