@@ -286,6 +286,26 @@ def test_recovers_from_a_safety_stop_beside_a_doorway(ros, executor):
     assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds[-1].linear.x < 0.0, scan=side)
 
 
+def test_boxed_in_by_a_corner_at_its_side_it_turns_away(ros, executor):
+    """A wall corner grazes the body's left side, readings in the front and rear halves.
+
+    Forward and back are both stopped; with the path straight ahead, turning toward it
+    would not move the robot at all (it stood there for ever, warehouse 2026-12-22), so it
+    turns in place to the right, carrying the corner toward its rear.
+    """
+    make_controller(executor, sim_time=False, controller_type='pure_pursuit')
+    probe = Probe(executor)
+    probe.send_route([[0.0, 0.0], [3.0, 0.0]])
+    corner = np.full(360, np.inf)
+    corner[80:101] = 0.122  # 80-100 deg to the left, 2 cm from the body
+    assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds and probe.cmds[-1].angular.z < 0.0,
+                scan=corner), [(c.linear.x, c.angular.z) for c in probe.cmds[-3:]]
+    assert probe.cmds[-1].linear.x == 0.0
+    mirrored = np.roll(corner[::-1], 1)  # the same corner on the right: it turns left
+    assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds[-1].angular.z > 0.0, scan=mirrored)
+    assert probe.cmds[-1].linear.x == 0.0
+
+
 def test_missing_or_corrupt_model_falls_back_to_pure_pursuit(ros, executor, tmp_path, capfd):
     from rclpy.parameter import Parameter
     ctrl = make_controller(executor, sim_time=False, model_path=str(tmp_path / 'none.pt'))

@@ -44,6 +44,7 @@ BODY_MARGIN = 0.02           # [m] beyond the footprint: a reading this close is
 LOOKAHEAD_PER_CLEARANCE = 1.5  # pure pursuit looks ahead at most this times the clearance
 RECOVERY_SPEED = 0.25        # backing-off speed as a fraction of max_linear_speed
 RECOVERY_TURN_GAIN = 1.5     # [1/s] turn rate per radian of bearing to the path, backing off
+RECOVERY_SPIN = 0.5          # [rad/s] boxed in ahead and behind: turn in place at this rate
 WATCHDOG_PERIOD = 0.25       # [s wall] how often the wall-clock watchdog looks
 WATCHDOG_MIN_SILENCE = 1.0   # [s wall] odometry silence that always stops the robot
 
@@ -370,15 +371,28 @@ class ControllerNode(ManagedNode):
         return min(p['lookahead'], max(p['recovery_lookahead'], LOOKAHEAD_PER_CLEARANCE * near))
 
     def _recovery_command(self, pose):
-        """Back off (if the rear is clear) while turning toward the path close ahead."""
+        """Back off (if the rear is clear) while turning toward the path close ahead.
+
+        Boxed in ahead and behind (a corner grazing the body's side reads in both halves),
+        it turns in place instead, carrying the nearest reading toward the rear: a round
+        body can always turn, and turning toward the path may not move it at all.
+        """
         p = self.params
         self._careful_until = self._tracker.progress + p['recovery_distance']
+        if self._obstacle_within(backward=True):
+            return 0.0, -math.copysign(RECOVERY_SPIN, self._nearest_reading_angle())
         target = to_robot_frame(self._tracker.lookahead_point(pose[:2],
                                                               p['recovery_lookahead']), pose)
         bearing = math.atan2(target[1], target[0])
-        blocked_behind = self._obstacle_within(backward=True)
-        v = 0.0 if blocked_behind else -RECOVERY_SPEED * p['max_linear_speed']
-        return v, RECOVERY_TURN_GAIN * bearing
+        return -RECOVERY_SPEED * p['max_linear_speed'], RECOVERY_TURN_GAIN * bearing
+
+    def _nearest_reading_angle(self) -> float:
+        """Signed angle [rad] (robot frame, left positive) of the closest valid reading."""
+        ranges, angles = self._scan_arrays()
+        valid = np.isfinite(ranges) & (ranges >= self._scan.range_min)
+        if not valid.any():
+            return 0.0
+        return float(np.angle(np.exp(1j * angles[valid][np.argmin(ranges[valid])])))
 
     def watchdog_callback(self):
         """Stop on silent odometry measured on the wall clock (sim time may have stopped)."""
