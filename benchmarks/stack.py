@@ -39,7 +39,7 @@ from mdp_planner.core.occupancy import OccupancyGrid  # noqa: E402
 from mdp_planner.core.polyline import path_length  # noqa: E402
 from mdp_planner.sim.walkers import WALKER_RADIUS  # noqa: E402
 from mdp_planner.tools.record import RunRecord  # noqa: E402
-from mdp_planner.tools.scenarios import sample_start_goal  # noqa: E402
+from mdp_planner.tools.scenarios import sample_start_goal, walkers_across  # noqa: E402
 
 MAX_SPEED = 0.22  # [m/s] TurtleBot3 Burger
 STACK = [sys.executable, '-m', 'mdp_planner.bringup', '--quiet']
@@ -49,11 +49,6 @@ AXES = {'controller': ('controller_node', 'controller_type', ('pure_pursuit', 't
         'solver': ('decision_node', 'solver',
                    ('value_iteration', 'policy_iteration', 'q_learning'))}
 MAX_WALKERS = 3
-WALKER_SPEED = (0.5, 1.0)  # [m/s] a person's walk
-WALKER_HALF_LENGTH = (0.6, 1.5)  # [m] each side of the start-goal line
-WALKER_SKEW = np.radians(30.0)  # [rad] largest angle between a walk and the line's normal
-WALKER_END_CLEARANCE = 0.3  # [m] a walk keeps this far from the robot's start and goal
-WALKER_SPACING = 0.6  # [m] between two walks' crossings of the line: no wall of people
 MAP_NAMES = ('tb3_sandbox', 'depot', 'warehouse', 'office')
 
 
@@ -68,54 +63,6 @@ def drive(map_path, start, goal, workdir, timeout, extra=()):
     subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                    timeout=timeout + 60)
     return RunRecord.load(str(rec)) if rec.exists() else None
-
-
-def segment_point_distance(a, b, p) -> np.ndarray:
-    """Distance [m] from point ``p`` (2,) to each segment ``a[i]`` - ``b[i]`` ((N, 2) each)."""
-    a, b = np.atleast_2d(a)[:, :2], np.atleast_2d(b)[:, :2]
-    d, w = b - a, np.asarray(p, np.float64)[:2] - a
-    t = np.clip((w * d).sum(axis=1) / np.maximum((d * d).sum(axis=1), 1e-12), 0.0, 1.0)
-    return np.linalg.norm(w - t[:, None] * d, axis=1)
-
-
-def walkers_across(free_grid, start, goal, n, rng, tries=500) -> list:
-    """Up to ``n`` walkers ``[x0, y0, x1, y1, speed]`` [m, m/s] crossing the start-goal line.
-
-    Each walk crosses the straight line from ``start`` to ``goal`` at a point of its middle
-    third, within ``WALKER_SKEW`` of square to it, ``WALKER_HALF_LENGTH`` to either side,
-    at ``WALKER_SPEED``, starting from either end. Walkers go through walls, so the whole
-    walk must be free in ``free_grid`` (the map inflated by the walker's radius), and it
-    keeps ``WALKER_END_CLEARANCE`` (plus the radii) off the robot's start and goal and
-    crosses ``WALKER_SPACING`` from the others' crossings. Where a wall (or another walk)
-    takes the middle third, the second half of the ``tries`` draws may cross anywhere on
-    the line; a walker that finds no walk even so is left out. The i-th walker depends
-    only on ``rng``'s state, so n = 1 and n = 2 share the first.
-    """
-    s, g = np.asarray(start, np.float64)[:2], np.asarray(goal, np.float64)[:2]
-    heading = np.arctan2(*(g - s)[::-1])
-    keep_off = WALKER_END_CLEARANCE + WALKER_RADIUS + 0.105  # body radius of the robot
-    out, crossings = [], []
-    for _ in range(n):
-        # All draws at once (the same number per walker, so the nesting holds): the first
-        # valid one wins.
-        share = np.where(np.arange(tries) < tries // 2, 1 / 3, 0.0)
-        cross = s + (share + rng.uniform(0, 1, tries) * (1 - 2 * share))[:, None] * (g - s)
-        angle = heading + np.pi / 2 + rng.uniform(-WALKER_SKEW, WALKER_SKEW, tries)
-        half = rng.uniform(*WALKER_HALF_LENGTH, tries)[:, None]
-        speed = rng.uniform(*WALKER_SPEED, tries)
-        sign = np.where(rng.random(tries) < 0.5, 1.0, -1.0)[:, None]
-        step = sign * half * np.column_stack([np.cos(angle), np.sin(angle)])
-        a, b = cross + step, cross - step
-        ok = (free_grid.segments_free(a, b)
-              & (np.minimum(segment_point_distance(a, b, s), segment_point_distance(a, b, g))
-                 > keep_off))
-        for c in crossings:
-            ok &= np.linalg.norm(cross - c, axis=1) >= WALKER_SPACING
-        if ok.any():
-            i = int(np.argmax(ok))
-            out.append([*np.round([*a[i], *b[i]], 3).tolist(), round(float(speed[i]), 2)])
-            crossings.append(cross[i])
-    return out
 
 
 def descendants(pid) -> list:
@@ -316,8 +263,12 @@ def main():
                    help='drives only: no memory footprint, no startup latency')
     p.add_argument('--report', action='store_true',
                    help='print the table of the saved results (no drives)')
+    p.add_argument('--out', default=None,
+                   help='results JSON (default benchmarks/results/stack.json, '
+                   'stack_quick.json with --quick)')
     args = p.parse_args()
-    out = ROOT / 'benchmarks' / 'results' / ('stack_quick.json' if args.quick else 'stack.json')
+    out = Path(args.out) if args.out else ROOT / 'benchmarks' / 'results' / (
+        'stack_quick.json' if args.quick else 'stack.json')
     if args.report:
         print(table(json.loads(out.read_text())))
         return

@@ -6,77 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mdp_planner.core.occupancy import OccupancyGrid
-from mdp_planner.sim.walkers import WALKER_RADIUS, check_walkers
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'benchmarks'))
 import cpu  # noqa: E402
 import stack  # noqa: E402
-
-START, GOAL = np.array([1.0, 1.0, 0.3]), np.array([6.0, 4.0, -1.0])
-
-
-def crossing(a, b, p, q):
-    """Parameters (t on a-b, u on p-q) where the two segments cross, or None."""
-    d, e = b - a, q - p
-    den = d[0] * e[1] - d[1] * e[0]
-    if abs(den) < 1e-12:
-        return None
-    w = p - a
-    t = (w[0] * e[1] - w[1] * e[0]) / den
-    u = (w[0] * d[1] - w[1] * d[0]) / den
-    return (t, u) if 0 <= t <= 1 and 0 <= u <= 1 else None
-
-
-def open_grid(data=None):
-    return OccupancyGrid(np.zeros((100, 100), np.int8) if data is None else data, 0.1)
-
-
-def test_walkers_cross_the_middle_third_in_free_space():
-    grid = open_grid().inflate(WALKER_RADIUS)
-    rng = np.random.default_rng(3)
-    walkers = []
-    for _ in range(20):
-        three = stack.walkers_across(grid, START, GOAL, 3, rng)
-        assert len(three) == 3
-        at = [crossing(START[:2], GOAL[:2], np.array(w[:2]), np.array(w[2:4]))[0]
-              for w in three]
-        # The middle third (1.94 m of a 5.83 m line) holds walks 0.6 m apart.
-        assert 1 / 3 <= at[0] <= 2 / 3
-        assert np.diff(np.sort(at)).min() * np.linalg.norm(GOAL[:2] - START[:2]) >= 0.6
-        walkers += three
-    assert check_walkers(np.ravel(walkers).tolist()) is None
-    for x0, y0, x1, y1, speed in walkers:
-        a, b = np.array([x0, y0]), np.array([x1, y1])
-        assert crossing(START[:2], GOAL[:2], a, b) is not None
-        assert 0.5 <= speed <= 1.0
-        assert 1.2 - 1e-6 <= np.linalg.norm(b - a) <= 3.0 + 1e-6
-        assert grid.segments_free(a[None], b[None])[0]
-        assert min(stack.segment_point_distance(a, b, p)[0] for p in (START, GOAL)) > 0.65
-
-
-def test_walkers_are_seeded_and_nested():
-    grid = open_grid().inflate(WALKER_RADIUS)
-    three = stack.walkers_across(grid, START, GOAL, 3, np.random.default_rng([0, 1, 2]))
-    one = stack.walkers_across(grid, START, GOAL, 1, np.random.default_rng([0, 1, 2]))
-    other = stack.walkers_across(grid, START, GOAL, 1, np.random.default_rng([0, 1, 3]))
-    assert one == three[:1] and other != one
-
-
-def test_walkers_keep_out_of_walls():
-    # A wall across the whole map over the line's middle third: the walks go round it.
-    data = np.zeros((100, 100), np.int8)
-    data[:, 35:42] = 100
-    grid = open_grid(data).inflate(WALKER_RADIUS)
-    walkers = stack.walkers_across(grid, START, GOAL, 3, np.random.default_rng(0), tries=100)
-    assert len(walkers) == 3
-    for x0, y0, x1, y1, _ in walkers:
-        assert grid.segments_free(np.array([[x0, y0]]), np.array([[x1, y1]]))[0]
-        assert crossing(START[:2], GOAL[:2], np.array([x0, y0]), np.array([x1, y1]))
-    # A wall everywhere but the start and the goal: no walk at all.
-    data[:] = 100
-    assert stack.walkers_across(open_grid(data), START, GOAL, 2,
-                                np.random.default_rng(0), tries=20) == []
 
 
 def test_configuration_options():

@@ -27,7 +27,8 @@ from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.nodes.conversions import msg_to_points, yaw_to_quaternion
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
 from mdp_planner.tools.record import RunRecord
-from mdp_planner.tools.scenarios import sample_start_goal
+from mdp_planner.sim.walkers import WALKER_RADIUS
+from mdp_planner.tools.scenarios import sample_start_goal, walkers_across
 
 ROBOT_RADIUS = 0.2
 STACK = [sys.executable, '-m', 'mdp_planner.bringup', '--quiet']
@@ -220,6 +221,32 @@ def test_q_learning_reroutes_around_the_blocker(executor, tmp_path):
     check_arrival(record, code, out)
     assert record.blockers, 'no blocker was placed'
     assert record.route_changes() >= 1, out[-3000:]
+
+
+def test_a_walker_crossing_the_route_is_let_by(executor, tmp_path):
+    """A person paces across the robot's way (a drive benchmark scenario): no contact.
+
+    The robot meets the walker on the way (they come within a metre of each other at the
+    same sim time), the record lists the walker and its moving trajectory, and the robot
+    arrives with no collision: the walker waits for a robot in its way, the controller
+    stops for a walker in front.
+    """
+    map_path = MAPS / 'warehouse.yaml'
+    grid, start, goal = scenario(map_path, seed=5)
+    walkers = walkers_across(grid.inflate(WALKER_RADIUS), start, goal, 1,
+                             np.random.default_rng(0))
+    assert len(walkers) == 1
+    record, plans, code, out = drive(executor, tmp_path, map_path, start, goal,
+                                     '--walker', *map(str, walkers[0]))
+    check_arrival(record, code, out)
+    assert [w['segment'] + [w['speed']] for w in record.walkers] == walkers
+    walked = np.asarray(record.walkers[0]['trajectory'])
+    assert np.ptp(walked[:, 1:3], axis=0).max() > 0.5, 'the walker did not walk'
+    robot = np.asarray(record.trajectory)
+    at = np.column_stack([np.interp(walked[:, 0], robot[:, 0], robot[:, i]) for i in (1, 2)])
+    during = (walked[:, 0] >= robot[0, 0]) & (walked[:, 0] <= robot[-1, 0])
+    gap = np.hypot(*(walked[during, 1:3] - at[during]).T).min()
+    assert gap < 1.0, f'the robot never met the walker (closest {gap:.2f} m)'
 
 
 def test_one_process(executor, tmp_path):

@@ -1,4 +1,8 @@
-"""Seeded start/goal pairs on a map, for end-to-end tests and the drive benchmark."""
+"""Seeded scenarios on a map, for end-to-end tests and the drive benchmarks.
+
+Start/goal pairs, poses and goal tours in one free component, and walkers that cross the
+straight line between a start and a goal.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,15 @@ import numpy as np
 from scipy import ndimage
 
 from mdp_planner.core.occupancy import OccupancyGrid
+from mdp_planner.core.polyline import point_segment_distance
+from mdp_planner.sim.robot import RobotConfig
+from mdp_planner.sim.walkers import WALKER_RADIUS
+
+WALKER_SPEED = (0.5, 1.0)  # [m/s] a person's walk
+WALKER_HALF_LENGTH = (0.6, 1.5)  # [m] each side of the start-goal line
+WALKER_SKEW = np.radians(30.0)  # [rad] largest angle between a walk and the line's normal
+WALKER_END_CLEARANCE = 0.3  # [m] a walk keeps this far from the robot's start and goal
+WALKER_SPACING = 0.6  # [m] between two walks' crossings of the line: no wall of people
 
 
 def _candidates(grid, robot_radius, min_clearance, allow_unknown):
@@ -90,3 +103,44 @@ def sample_tour(grid: OccupancyGrid, n_goals: int, seed: int = 0, robot_radius: 
         out.append(here)
     yaw = rng.uniform(-np.pi, np.pi, (len(out), 1))
     return np.round(np.hstack([np.array(out), yaw]), 3)
+
+
+def walkers_across(free_grid: OccupancyGrid, start, goal, n: int, rng,
+                   tries: int = 500, robot_radius: float = RobotConfig.radius) -> list:
+    """Up to ``n`` walkers ``[x0, y0, x1, y1, speed]`` [m, m/s] crossing the start-goal line.
+
+    Each walk crosses the straight line from ``start`` to ``goal`` at a point of its middle
+    third, within ``WALKER_SKEW`` of square to it, ``WALKER_HALF_LENGTH`` to either side,
+    at ``WALKER_SPEED``, starting from either end. Walkers go through walls, so the whole
+    walk must be free in ``free_grid`` (the map inflated by the walker's radius), and it
+    keeps ``WALKER_END_CLEARANCE`` (plus the walker's radius and ``robot_radius`` [m]) off
+    the robot's start and goal and crosses ``WALKER_SPACING`` from the others' crossings.
+    Where a wall (or another walk) takes the middle third, the second half of the
+    ``tries`` draws may cross anywhere on the line; a walker that finds no walk even so is
+    left out. The i-th walker depends only on ``rng``'s state, so n = 1 and n = 2 share
+    the first.
+    """
+    s, g = np.asarray(start, np.float64)[:2], np.asarray(goal, np.float64)[:2]
+    heading = np.arctan2(*(g - s)[::-1])
+    keep_off = WALKER_END_CLEARANCE + WALKER_RADIUS + robot_radius
+    out, crossings = [], []
+    for _ in range(n):
+        # All draws at once (the same number per walker, so the nesting holds): the first
+        # valid one wins.
+        share = np.where(np.arange(tries) < tries // 2, 1 / 3, 0.0)
+        cross = s + (share + rng.uniform(0, 1, tries) * (1 - 2 * share))[:, None] * (g - s)
+        angle = heading + np.pi / 2 + rng.uniform(-WALKER_SKEW, WALKER_SKEW, tries)
+        half = rng.uniform(*WALKER_HALF_LENGTH, tries)[:, None]
+        speed = rng.uniform(*WALKER_SPEED, tries)
+        sign = np.where(rng.random(tries) < 0.5, 1.0, -1.0)[:, None]
+        step = sign * half * np.column_stack([np.cos(angle), np.sin(angle)])
+        a, b = cross + step, cross - step
+        ends = point_segment_distance(np.stack([s, g]), a, b)  # (2, tries)
+        ok = free_grid.segments_free(a, b) & (ends.min(axis=0) > keep_off)
+        for c in crossings:
+            ok &= np.linalg.norm(cross - c, axis=1) >= WALKER_SPACING
+        if ok.any():
+            i = int(np.argmax(ok))
+            out.append([*np.round([*a[i], *b[i]], 3).tolist(), round(float(speed[i]), 2)])
+            crossings.append(cross[i])
+    return out
