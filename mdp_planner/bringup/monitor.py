@@ -35,7 +35,7 @@ from visualization_msgs.msg import MarkerArray
 from mdp_planner.core.polyline import nearest_segment, path_length, point_along
 from mdp_planner.nodes import localization
 from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_points, pose_xy_yaw,
-                                           yaw_to_quaternion)
+                                           roadmap_from_cdr, yaw_to_quaternion)
 from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
 from mdp_planner.nodes.validation import DropLog, check_frame
@@ -114,7 +114,8 @@ class StackMonitor(Node):
         self.path_client = None if ComputePathToPose is None else ActionClient(
             self, ComputePathToPose, 'compute_path_to_pose')
         self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
-        self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED)
+        self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED,
+                                 raw=True)
         self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
         self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
         self.create_subscription(Path, 'route', self.route_callback, LATCHED)
@@ -130,9 +131,9 @@ class StackMonitor(Node):
     def map_callback(self, msg):
         self.have_map = True
 
-    def roadmap_callback(self, msg):
+    def roadmap_callback(self, data):
         try:
-            nodes, edges = markers_to_graph(msg)
+            nodes, edges = markers_to_graph(roadmap_from_cdr(data))
         except ValueError:
             return
         with self.lock:

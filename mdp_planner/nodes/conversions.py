@@ -13,6 +13,8 @@ from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
 from mdp_planner.core.occupancy import OccupancyGrid
+from mdp_planner.nodes import cdr
+from mdp_planner.nodes.validation import points_xy
 
 
 def yaw_to_quaternion(yaw: float) -> Quaternion:
@@ -120,25 +122,45 @@ def edge_belief_markers(nodes, edges, belief, frame_id: str, stamp,
 def markers_to_graph(msg: MarkerArray):
     """Read ``(nodes (N, 2), edges (E, 2))`` back from a roadmap marker array.
 
-    Raises ValueError if the array breaks the contract (no nodes marker, an odd number
-    of edge points, an endpoint that is not a node point).
+    ``msg`` is a MarkerArray or what :func:`roadmap_from_cdr` read. Raises ValueError if
+    the array breaks the contract (no nodes marker, an odd number of edge points, an
+    endpoint that is not a node point).
     """
     node_marker = next((m for m in msg.markers if m.ns == 'nodes'), None)
     edge_marker = next((m for m in msg.markers if m.ns == 'edges'), None)
     if node_marker is None:
         raise ValueError('roadmap has no "nodes" marker')
-    nodes = np.array([(p.x, p.y) for p in node_marker.points], dtype=np.float64).reshape(-1, 2)
+    nodes = points_xy(node_marker.points)
     if edge_marker is None or len(edge_marker.points) == 0:
         return nodes, np.zeros((0, 2), dtype=np.int64)
     if len(edge_marker.points) % 2:
         raise ValueError('roadmap "edges" marker has an odd number of points')
-    index = {(x, y): i for i, (x, y) in enumerate(map(tuple, nodes))}
-    try:
-        flat = [index[(p.x, p.y)] for p in edge_marker.points]
-    except KeyError as exc:
-        raise ValueError(f'roadmap edge endpoint {exc} is not a node point') from exc
-    edges = np.array(flat, dtype=np.int64).reshape(-1, 2)
+    # Each endpoint is an exact copy of a node point: find it by binary search.
+    keys = nodes[:, 0] + 1j * nodes[:, 1]
+    order = np.argsort(keys)
+    ends = points_xy(edge_marker.points)
+    wanted = ends[:, 0] + 1j * ends[:, 1]
+    pos = np.minimum(np.searchsorted(keys[order], wanted), max(len(keys) - 1, 0))
+    found = keys[order][pos] == wanted if len(keys) else np.zeros(len(wanted), bool)
+    if not found.all():
+        x, y = ends[np.argmin(found)]
+        raise ValueError(f'roadmap edge endpoint ({x}, {y}) is not a node point')
+    edges = order[pos].astype(np.int64).reshape(-1, 2)
     return nodes, np.sort(edges, axis=1)
+
+
+def roadmap_from_cdr(data):
+    """The roadmap MarkerArray serialized in ``data`` (a ``raw=True`` subscription's bytes).
+
+    Read with :func:`mdp_planner.nodes.cdr.read` (points as arrays: ~0.5 ms on warehouse
+    where rclpy's deserializer takes ~0.2 s); bytes it cannot read are deserialized the
+    usual way.
+    """
+    try:
+        return cdr.read(data, MarkerArray)
+    except cdr.CdrError:
+        from rclpy.serialization import deserialize_message
+        return deserialize_message(data, MarkerArray)
 
 
 # ---------------------------------------------------------------------- paths

@@ -26,7 +26,7 @@ from visualization_msgs.msg import MarkerArray
 from mdp_planner.core.decider import PRIORS, SOLVERS, Decider, DeciderSettings, Scan
 from mdp_planner.nodes import localization
 from mdp_planner.nodes.conversions import (edge_belief_markers, markers_to_graph, msg_to_grid,
-                                           msg_to_points, path_to_msg)
+                                           msg_to_points, path_to_msg, roadmap_from_cdr)
 from mdp_planner.nodes.lifecycle import ManagedNode
 from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
@@ -160,7 +160,9 @@ class DecisionNode(ManagedNode):
         self.route_pub = self.create_lifecycle_publisher(Path, 'route', LATCHED)
         self.status_pub = self.create_lifecycle_publisher(String, 'decision_status', RELIABLE)
         self.beliefs_pub = self.create_lifecycle_publisher(MarkerArray, 'edge_beliefs', LATCHED)
-        self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED)
+        # Raw: cdr reads it in ~1 ms where rclpy's deserializer takes ~0.2 s on warehouse.
+        self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED,
+                                 raw=True)
         self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
         self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
         self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
@@ -190,7 +192,8 @@ class DecisionNode(ManagedNode):
             self._params_changed = True
         self._wake.set()
 
-    def roadmap_callback(self, msg):
+    def roadmap_callback(self, data):
+        msg = roadmap_from_cdr(data)
         reason = check_roadmap_markers(msg, self.params['frame_id'])
         if reason is not None:
             self.drops.drop('roadmap', reason)

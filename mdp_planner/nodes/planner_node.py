@@ -42,7 +42,7 @@ from mdp_planner.core.search import ALGORITHMS
 from mdp_planner.core.smoothing import METHODS
 from mdp_planner.nodes import localization
 from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_grid, path_to_msg,
-                                           quaternion_to_yaw)
+                                           quaternion_to_yaw, roadmap_from_cdr)
 from mdp_planner.nodes.lifecycle import ManagedNode
 from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
@@ -269,7 +269,9 @@ class PlannerNode(ManagedNode):
                                                      callback_group=self._requests_group)
         self.plan_pub = self.create_lifecycle_publisher(Path, 'plan', LATCHED)
         self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
-        self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED)
+        # Raw: read in the worker by cdr (rclpy's deserializer takes ~0.2 s on warehouse).
+        self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED,
+                                 raw=True)
         self._keepout_topic = self.create_subscription(
             OccupancyGridMsg, 'keepout_mask', self.keepout_callback, LATCHED).topic_name
         self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
@@ -336,9 +338,9 @@ class PlannerNode(ManagedNode):
         """A new map (checked and converted in the worker)."""
         self._post(map=msg)
 
-    def roadmap_callback(self, msg):
-        """A new roadmap marker array (checked and converted in the worker)."""
-        self._post(roadmap=msg)
+    def roadmap_callback(self, data):
+        """A new roadmap marker array, serialized (read, checked, converted in the worker)."""
+        self._post(roadmap=data)
 
     def keepout_callback(self, msg):
         """A new keepout-filter mask (checked and converted in the worker)."""
@@ -631,7 +633,7 @@ class PlannerNode(ManagedNode):
                     self.planner.set_keepout(mask)
                     log.info('keepout mask received')
         if 'roadmap' in inbox:
-            msg = inbox['roadmap']
+            msg = roadmap_from_cdr(inbox['roadmap'])
             error = check_roadmap_markers(msg, frame)
             if not error:
                 try:

@@ -324,7 +324,7 @@ def check_roadmap_markers(msg, frame_id: Optional[str] = None,
         error = _check_header(m, frame_id)
         if error:
             return f'{m.ns} marker: {error}'
-    pts = _xy(nodes[0].points)
+    pts = points_xy(nodes[0].points)
     if not np.isfinite(pts).all():
         return 'non-finite roadmap node'
     if len(pts) and np.abs(pts).max() > MAX_COORDINATE:
@@ -333,7 +333,7 @@ def check_roadmap_markers(msg, frame_id: Optional[str] = None,
     if len(np.unique(keys)) != len(keys):
         return 'duplicate roadmap node points'
     if edges:
-        ends = _xy(edges[0].points)
+        ends = points_xy(edges[0].points)
         if len(ends) % 2:
             return f'odd number of edge points: {len(ends)}'
         if len(ends) and not np.isin(ends[:, 0] + 1j * ends[:, 1], keys).all():
@@ -341,7 +341,14 @@ def check_roadmap_markers(msg, frame_id: Optional[str] = None,
     return None
 
 
-def _xy(points) -> np.ndarray:
+def points_xy(points) -> np.ndarray:
+    """(N, 2) x, y [m] of a ``geometry_msgs/Point[]`` field.
+
+    ``points`` are Point objects, or the (N, 3) array :func:`mdp_planner.nodes.cdr.read`
+    gives for them.
+    """
+    if isinstance(points, np.ndarray):
+        return np.array(points[:, :2], dtype=np.float64).reshape(-1, 2)
     return np.array([(p.x, p.y) for p in points], dtype=np.float64).reshape(-1, 2)
 
 
