@@ -20,6 +20,9 @@ $(VENV)/.runtime: requirements.txt setup.py setup.cfg package.xml $(INTERFACES) 
 	$(PIP) install -q -r requirements.txt
 	$(PIP) install -q --no-deps --no-build-isolation -e .
 	$(PY) mdp_planner/tools/build_interfaces.py --keep-going
+	@# Byte-compiled now, as a non-editable install would be: each node process then starts
+	@# without compiling the package (~0.3 s where PYTHONDONTWRITEBYTECODE is set).
+	$(PY) -m compileall -q mdp_planner
 	touch $@
 
 $(VENV)/.test: requirements-test.txt $(VENV)/.runtime

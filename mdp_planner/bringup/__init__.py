@@ -290,20 +290,26 @@ def stop_tap(tap, args) -> None:
 
 def run(args):
     """Start the stack, drive to the goal; return (record, why it failed or '')."""
+    from mdp_planner.bringup.console import Console, LogSink, default_log_dir
+
+    map_path = str(Path(args.map).resolve()) if args.map else str(package_paths.default_map())
+    overrides = node_overrides(args, map_path)
+    args.log_path = Path(args.log_dir or default_log_dir(args.record)) / 'stack.log'
+    # The node processes first: their start-up (~0.5 s of imports each) is most of the time
+    # to the first plan, and the monitor's imports below overlap it. The log sink catches up
+    # on their first lines (rosout is transient local).
+    procs = start_processes(args, overrides) if args.processes else {}
+
     import rclpy
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
 
-    from mdp_planner.bringup.console import Console, LogSink, default_log_dir
     from mdp_planner.bringup.monitor import StackMonitor
     from mdp_planner.nodes.spin import IsolatedExecutors
 
-    map_path = str(Path(args.map).resolve()) if args.map else str(package_paths.default_map())
     record = RunRecord(map=map_path, start=list(args.start), goal=list(args.goal),
                        blocker_size=args.blocker_size)
     record.set_walkers(args.walker)
-    overrides = node_overrides(args, map_path)
-    args.log_path = Path(args.log_dir or default_log_dir(args.record)) / 'stack.log'
     console = Console(show_progress=not args.quiet)
     console.line(f'node logs: {args.log_path}')
     # A namespace remap here applies to every node of this process, the monitor included.
@@ -316,7 +322,6 @@ def run(args):
                signal_handler_options=SignalHandlerOptions.NO)
     # Verbose runs print every line through rcutils already; the sink then only files them.
     log_sink = LogSink(args.log_path, terminal_level=1000 if args.verbose else 30)
-    procs = start_processes(args, overrides) if args.processes else {}
     nodes = [log_sink] + ([] if args.processes else make_nodes(args.nodes, overrides))
     monitor = None
     if not args.serve:

@@ -16,7 +16,6 @@ from typing import Optional
 
 import numpy as np
 import yaml
-from scipy import ndimage
 
 FREE = 0
 OCCUPIED = 100
@@ -237,6 +236,9 @@ class OccupancyGrid:
             if not blocked.any():
                 dist = np.full(self.data.shape, np.inf)
             else:
+                # Imported here: scipy.ndimage costs ~0.3 s of start-up in every process that
+                # only converts grids (controller, navigator, the bringup).
+                from scipy import ndimage
                 dist = ndimage.distance_transform_edt(~blocked) * self.resolution
             self._cache[key] = dist
         return self._cache[key]
