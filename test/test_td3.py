@@ -297,6 +297,37 @@ def test_save_load_gives_identical_actions(tmp_path):
     assert np.array_equal(TD3.load(str(actor_only)).predict(obs)[0], model.predict(obs)[0])
 
 
+def test_loading_a_model_to_act_builds_no_optimiser():
+    """controller_node's load: no Adam, so no torch._dynamo import (~2 s of CPU at start-up).
+
+    In the stack benchmark the goal goes out as soon as the planner answers; the robot
+    stood still while controller_node was still loading the TD3 model, and that wait
+    counted as drive time (benchmarks/td3_replay.py drives the same plans without ROS).
+    A fresh interpreter, since another test may have imported torch._dynamo already.
+    """
+    import subprocess
+    import sys
+    code = ('import sys, numpy as np\n'
+            'from mdp_planner.core.td3 import TD3\n'
+            f'm = TD3.load({str(MODEL)!r})\n'
+            'm.predict(np.zeros(m.obs_dim, np.float32))\n'
+            'print(m._optimizers is None, "torch._dynamo" in sys.modules)\n')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1], timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ['True', 'False']
+
+
+def test_optimisers_made_on_first_use_take_the_current_rate(tmp_path):
+    model = tiny(learning_rate=lambda progress: 1e-3 * progress)
+    model._set_lr(2e-4)  # as learn() does before the first update
+    assert model._optimizers is None
+    assert all(g['lr'] == 2e-4 for opt in (model.actor_optimizer, model.critic_optimizer)
+               for g in opt.param_groups)
+    model._set_lr(1e-4)
+    assert all(g['lr'] == 1e-4 for g in model.critic_optimizer.param_groups)
+
+
 def test_interrupted_run_resumes_from_checkpoint(tmp_path):
     ckpt = tmp_path / 'ckpt.pt'
     model = tiny(action_noise=0.1)

@@ -237,10 +237,11 @@ class TD3:
         self.critic_target.load_state_dict(self.critic.state_dict())
         for p in (*self.actor_target.parameters(), *self.critic_target.parameters()):
             p.requires_grad_(False)
-        lr = self._current_lr(1.0)
-        fused = self.device.type in ('cpu', 'cuda')
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=lr, fused=fused)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=fused)
+        # The optimisers are made when first needed (learn, save, a checkpoint's state):
+        # the first torch.optim.Adam imports torch._dynamo, about 2 s of CPU, which a model
+        # loaded only to act (controller_node) must not wait for.
+        self._optimizers = None
+        self._optimizer_lr = self._current_lr(1.0)
         self._online = [*self.actor.parameters(), *self.critic.parameters()]
         self._target = [*self.actor_target.parameters(), *self.critic_target.parameters()]
         self._replay_buffer: Optional[ReplayBuffer] = None  # allocated when first needed
@@ -259,6 +260,25 @@ class TD3:
         self._pending_reset_seed = self.seed
 
     # ------------------------------------------------------------------ helpers
+    def _make_optimizers(self):
+        if self._optimizers is None:
+            fused = self.device.type in ('cpu', 'cuda')
+            lr = self._optimizer_lr
+            self._optimizers = (
+                torch.optim.Adam(self.actor.parameters(), lr=lr, fused=fused),
+                torch.optim.Adam(self.critic.parameters(), lr=lr, fused=fused))
+        return self._optimizers
+
+    @property
+    def actor_optimizer(self) -> torch.optim.Optimizer:
+        """Adam on the actor, made on first use (acting needs none)."""
+        return self._make_optimizers()[0]
+
+    @property
+    def critic_optimizer(self) -> torch.optim.Optimizer:
+        """Adam on the twin critic, made on first use."""
+        return self._make_optimizers()[1]
+
     @property
     def replay_buffer(self) -> ReplayBuffer:
         """The replay buffer, allocated on first use (a model loaded to act needs none)."""
@@ -437,7 +457,10 @@ class TD3:
         return self
 
     def _set_lr(self, lr: float):
-        for opt in (self.actor_optimizer, self.critic_optimizer):
+        self._optimizer_lr = lr
+        if self._optimizers is None:
+            return  # made with this rate when first needed
+        for opt in self._optimizers:
             for group in opt.param_groups:
                 group['lr'] = lr
 
