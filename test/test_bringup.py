@@ -241,3 +241,39 @@ def test_node_processes_die_with_a_killed_stack():
     else:
         os.kill(child, signal.SIGKILL)
         pytest.fail('the child outlived the killed stack')
+
+
+def test_monitor_sends_no_goal_before_the_controller_publishes_cmd_vel(executor):
+    """controller_node loads TD3 (torch) for seconds; the goal waited for nothing before.
+
+    Measured on the stack benchmark's pairs: the robot stood 5-15 s of sim time after the
+    goal, counted as drive time (td3 median ratio 1.79 against 1.02 once moving).
+    """
+    from geometry_msgs.msg import Twist
+    from rclpy.node import Node
+
+    from mdp_planner.bringup.monitor import StackMonitor
+    monitor = StackMonitor(RunRecord(map='', start=[0, 0, 0], goal=[1, 0, 0]),
+                           namespace='/ready_probe')
+    other = Node('navigator_node', namespace='/ready_probe')  # a cmd_vel user, not a publisher
+    other.create_subscription(Twist, 'cmd_vel', lambda _: None, 10)
+    for node in (monitor, other):
+        executor.add_node(node)
+    try:
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        assert not monitor.controller_ready()
+        controller = Node('controller_node', namespace='/ready_probe')
+        controller.create_publisher(Twist, 'cmd_vel', 10)
+        executor.add_node(controller)
+        deadline = time.monotonic() + 10.0
+        while not monitor.controller_ready() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        assert monitor.controller_ready()
+        executor.remove_node(controller)
+        controller.destroy_node()
+    finally:
+        for node in (monitor, other):
+            executor.remove_node(node)
+            node.destroy_node()

@@ -68,12 +68,13 @@ class StackMonitor(Node):
     """Drive one goal through the stack and keep the record."""
 
     def __init__(self, record: RunRecord, blockers=(), demo_blocker=False, recorder='',
-                 planner_name='planner_node', **kwargs):
+                 planner_name='planner_node', controller_name='controller_node', **kwargs):
         """Record into ``record``; send the goal once ``planner_name`` (and ``recorder``) hear it.
 
         ``recorder`` names a node that must subscribe ``goal_pose`` before the goal goes out
         (the stack's tap, :data:`~mdp_planner.tools.topics.TAP_NAME`, so that a bag holds
-        the goal).
+        the goal). ``controller_name`` must publish ``cmd_vel`` first (see
+        :meth:`controller_ready`).
         """
         super().__init__('stack_monitor', **kwargs)
         self.params = ParameterSet(self, [
@@ -94,6 +95,8 @@ class StackMonitor(Node):
         self.demo_blocker = demo_blocker
         # Named, not counted: other nodes (navigator_node) subscribe goal_pose too.
         self.goal_listeners = {planner_name} | ({recorder} if recorder else set())
+        self.controller_name = controller_name
+        self._controller_since = None  # [s wall] when all but the controller was ready
         # The recorder must also have odom before the robot moves: with a process per node
         # it found the sim's topics seconds after the planner's, and bags lost the start.
         self.recorder = recorder
@@ -235,7 +238,7 @@ class StackMonitor(Node):
         if not self.goal_sent:
             ready = (self.have_map and self.pose is not None and self.record.roadmap is not None
                      and not self.missing_goal_listeners())
-            if ready and self.planner_ready():
+            if ready and self.planner_ready() and self.controller_ready():
                 self.send_goal()
             return
         self._check_rejection()
@@ -263,6 +266,29 @@ class StackMonitor(Node):
             self._probe = self._send_probe()
             return False
         return self._probe.done()
+
+    def controller_ready(self) -> bool:
+        """True once ``controller_name`` publishes ``cmd_vel`` (or PROBE_WAIT passed).
+
+        controller_node creates its publisher after loading its controller: the TD3 model
+        (with torch) takes seconds while the other node processes start too, and the sim
+        runs meanwhile. A goal sent before then had the robot stand still for 5-15 s of sim
+        time, counted as drive time (benchmarks/td3_replay.py: no such gap without ROS).
+        """
+        topic = self.get_namespace().rstrip('/') + '/cmd_vel'
+        if self.controller_name in {info.node_name for info in
+                                    self.get_publishers_info_by_topic(topic)}:
+            return True
+        now = time.monotonic()
+        if self._controller_since is None:
+            self._controller_since = now
+        if now - self._controller_since > PROBE_WAIT:
+            if self._controller_since != -math.inf:
+                self.get_logger().warning(f'no {self.controller_name} publishes cmd_vel after '
+                                          f'{PROBE_WAIT:.0f} s: sending the goal anyway')
+            self._controller_since = -math.inf  # said once
+            return True
+        return False
 
     def _send_probe(self):
         """Ask for a plan to the goal; the Future of the answer (None: server not up yet)."""
@@ -356,7 +382,8 @@ class StackMonitor(Node):
             if self.pose is None:
                 return 'waiting for the map-frame pose'
             if not self.goal_sent:
-                return f't={self.record.sim_time:7.2f} s  waiting for the map, roadmap and planner'
+                return (f't={self.record.sim_time:7.2f} s  waiting for the map, roadmap, planner '
+                        'and controller')
             to_go = self.distance_to_go()
             speed = self.recent_speed()
             if self.record.success:
