@@ -277,3 +277,21 @@ def test_monitor_sends_no_goal_before_the_controller_publishes_cmd_vel(executor)
         for node in (monitor, other):
             executor.remove_node(node)
             node.destroy_node()
+
+
+def test_the_record_says_where_and_when_each_contact_was(ros):
+    from std_msgs.msg import UInt32
+
+    from mdp_planner.bringup.monitor import StackMonitor
+    record = RunRecord(map='', start=[0, 0, 0], goal=[1, 0, 0])
+    monitor = StackMonitor(record, namespace='/contacts_probe')
+    try:
+        monitor.pose = (1.25, -0.5, 0.75)
+        monitor.collisions_callback(UInt32(data=0))
+        monitor.collisions_callback(UInt32(data=1))
+        monitor.collisions_callback(UInt32(data=1))  # the same count again: no new contact
+        contacts = [e for e in record.events if 'contact' in e]
+        assert record.collisions == 1 and len(contacts) == 1, record.events
+        assert 'contact 1 at (1.25, -0.50), heading 0.75 rad' in contacts[0]
+    finally:
+        monitor.destroy_node()

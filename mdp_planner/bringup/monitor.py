@@ -193,6 +193,11 @@ class StackMonitor(Node):
 
     def collisions_callback(self, msg):
         with self.lock:
+            if int(msg.data) > self.record.collisions and self.pose is not None:
+                # Where and when, not only how many: the record then says what went wrong.
+                x, y, yaw = self.pose
+                self.record.events.append(f'{self.now_s():.2f}: contact {int(msg.data)} at '
+                                          f'({x:.2f}, {y:.2f}), heading {yaw:.2f} rad')
             self.record.collisions = int(msg.data)
 
     def walkers_callback(self, msg):
