@@ -1,11 +1,12 @@
 """Whole-stack benchmark: drive success, time efficiency, footprint and startup latency.
 
 - Drives: seeded start/goal pairs on the real maps and generated office maps, each one run
-  of the ``stack`` bringup (all nodes in one process, sim time). Success rate, collisions,
+  of the ``stack`` bringup (a process per node, sim time). Success rate, collisions,
   and the drive time (sim seconds from sending the goal to resting at it, planning
   included) over (first plan length / max speed 0.22 m/s).
 - Configurations: every combination of ``--controller``, ``--engine``, ``--solver`` and
-  ``--walkers`` asked for drives the same seeded pairs (and the same walkers), so their
+  ``--walkers`` asked for (default: the stack's own, td3 on pybullet with value iteration
+  and no walkers) drives the same seeded pairs (and the same walkers), so their
   figures compare like for like. Walkers pace back and forth across the straight
   start-goal line near its middle third, at a person's speed; where the map leaves no
   room, fewer are placed (the table gives the mean placed).
@@ -44,11 +45,15 @@ from mdp_planner.tools.scenarios import sample_start_goal, walkers_across  # noq
 MAX_SPEED = 0.22  # [m/s] TurtleBot3 Burger
 STACK = [sys.executable, '-m', 'mdp_planner.bringup', '--quiet']
 #: configuration axis -> (node, parameter it sets, choices; the first is the stack default)
-AXES = {'controller': ('controller_node', 'controller_type', ('pure_pursuit', 'td3')),
-        'engine': ('sim_node', 'engine', ('planar', 'bullet')),
+# The first choice of each axis is config/params.yaml's (the stack default).
+AXES = {'controller': ('controller_node', 'controller_type', ('td3', 'pure_pursuit')),
+        'engine': ('sim_node', 'engine', ('bullet', 'planar')),
         'solver': ('decision_node', 'solver',
                    ('value_iteration', 'policy_iteration', 'q_learning'))}
 MAX_WALKERS = 3
+# What the stack ran before td3 and pybullet became its defaults (2026-12-22), when results
+# rows did not name their configuration yet.
+LEGACY_CONFIG = {'controller': 'pure_pursuit', 'engine': 'planar'}
 MAP_NAMES = ('tb3_sandbox', 'depot', 'warehouse', 'office')
 
 
@@ -116,8 +121,11 @@ def footprint(map_path, processes, settle=25.0):
     return peak
 
 
-def startup_to_first_plan(map_path, start, goal):
-    """Wall seconds from launching the stack to the first non-empty ``plan``."""
+def startup_to_first_plan(map_path, start, goal, processes=True):
+    """Wall seconds from launching the stack to the first non-empty ``plan``.
+
+    ``processes``: a process per node (the default), else ``--one-process``.
+    """
     import rclpy
     from nav_msgs.msg import Path as PathMsg
 
@@ -128,7 +136,8 @@ def startup_to_first_plan(map_path, start, goal):
     node.create_subscription(PathMsg, 'plan', lambda m: got.append(len(m.poses)), LATCHED)
     t0 = time.monotonic()
     proc = subprocess.Popen(STACK + ['--map', str(map_path), '--start', *map(str, start),
-                                     '--goal', *map(str, goal), '--timeout', '60'],
+                                     '--goal', *map(str, goal), '--timeout', '60']
+                            + ([] if processes else ['--one-process']),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     latency = float('nan')
@@ -146,9 +155,9 @@ def startup_to_first_plan(map_path, start, goal):
 def config_label(config) -> str:
     """``pure_pursuit / planar / value_iteration / 0 walkers`` for a row's configuration.
 
-    Rows from before the configuration axes existed ran the stack defaults.
+    Rows from before the configuration axes existed ran the stack defaults of then.
     """
-    config = config or {}
+    config = config or LEGACY_CONFIG
     names = [config.get(axis, choices[0]) for axis, (_, _, choices) in AXES.items()]
     return ' / '.join(names + [f"{config.get('walkers', 0)} walkers"])
 
@@ -197,7 +206,11 @@ def table(results) -> str:
                   f"| resident memory, one process | {fp['one process']:.0f} MB |",
                   f"| resident memory, one process per node (sum) | "
                   f"{fp['one process per node']:.0f} MB |",
-                  f"| startup to first plan (wall) | {results['startup_to_first_plan_s']:.2f} s |"]
+                  f"| startup to first plan, a process per node (wall) | "
+                  f"{results['startup_to_first_plan_s']:.2f} s |"]
+        if 'startup_one_process_s' in results:
+            lines.append(f"| startup to first plan, one process (wall) | "
+                         f"{results['startup_one_process_s']:.2f} s |")
     return '\n'.join(lines)
 
 
@@ -259,20 +272,24 @@ def main():
                    '(repeatable; default 0)')
     p.add_argument('--maps', action='append', default=[], metavar='NAME[,NAME]',
                    help=f'only these maps: {", ".join(MAP_NAMES)} (default all)')
+    p.add_argument('--footprint-only', action='store_true',
+                   help='no drives: only the memory footprint and the startup latency')
     p.add_argument('--no-footprint', action='store_true',
                    help='drives only: no memory footprint, no startup latency')
     p.add_argument('--report', action='store_true',
                    help='print the table of the saved results (no drives)')
     p.add_argument('--out', default=None,
                    help='results JSON (default benchmarks/results/stack.json, '
+                   'stack_footprint.json with --footprint-only, '
                    'stack_quick.json with --quick)')
     args = p.parse_args()
     out = Path(args.out) if args.out else ROOT / 'benchmarks' / 'results' / (
-        'stack_quick.json' if args.quick else 'stack.json')
+        'stack_quick.json' if args.quick else 'stack_footprint.json' if args.footprint_only
+        else 'stack.json')
     if args.report:
         print(table(json.loads(out.read_text())))
         return
-    pairs = args.pairs or (3 if args.quick else 25)
+    pairs = 0 if args.footprint_only else args.pairs or (3 if args.quick else 25)
     axes = {axis: choice_list(getattr(args, axis) or [choices[0]], choices, axis)
             for axis, (_, _, choices) in AXES.items()}
     walker_counts = [int(n) for n in choice_list(
@@ -286,7 +303,7 @@ def main():
     results = {'drives': {}, 'config': {'pairs_per_map': pairs, 'seed': args.seed,
                                         **axes, 'walkers': walker_counts, 'maps': map_names}}
     bar = tqdm(total=pairs * len(maps) * len(configs), desc='drives', file=sys.stderr)
-    for name, path in maps.items():
+    for name, path in maps.items() if pairs else ():
         grid = OccupancyGrid.from_yaml(str(path))
         walk_grid = grid.inflate(WALKER_RADIUS)
         scen = sample_start_goal(grid, pairs, seed=args.seed, min_distance=2.0,
@@ -318,7 +335,11 @@ def main():
                                    'one process per node': footprint(wh, True)}
         wgrid = OccupancyGrid.from_yaml(str(wh))
         s, g = sample_start_goal(wgrid, 1, seed=args.seed, min_distance=5, max_distance=15)[0]
-        results['startup_to_first_plan_s'] = startup_to_first_plan(wh, s, g)
+        # Median of three: one start-up is at the mercy of DDS discovery on a busy machine.
+        results['startup_to_first_plan_s'] = float(np.median(
+            [startup_to_first_plan(wh, s, g) for _ in range(3)]))
+        results['startup_one_process_s'] = float(np.median(
+            [startup_to_first_plan(wh, s, g, processes=False) for _ in range(3)]))
 
     print(table(results))
     out.parent.mkdir(parents=True, exist_ok=True)

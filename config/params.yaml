@@ -86,8 +86,8 @@
 
 /**/controller_node:
   ros__parameters:
-    controller_type: pure_pursuit  # or td3 (learned; see README: pure pursuit is the stack default
-                                   # because it had no collision in the end-to-end drives)
+    controller_type: td3     # learned (models/local_controller_td3.pt) or pure_pursuit (the
+                             # classical fallback)
     model_path: ""           # empty: the shipped mdp_planner/models/local_controller_td3.pt
     lookahead: 0.6           # [m] point ahead on the route steered to (the model's training value)
     goal_tolerance: 0.15     # [m] stop this close to the route's last point
@@ -128,7 +128,8 @@
     cmd_timeout: 0.5         # [s sim] no cmd_vel for this long: the robot stops
     max_command_age: 0.25    # [s sim] a moving robot waits for a cmd_vel this fresh (lockstep
                              # with the 10 Hz controller however busy the machine is)
-    engine: planar           # planar (exact numpy geometry) or bullet (pybullet rayTestBatch)
+    engine: bullet           # bullet (pybullet rayTestBatch) or planar (exact numpy geometry,
+                             # ~2-10x faster: for training)
     blocker_size: 0.3        # [m] side of the boxes on the blockers topic
     scan_noise_std: 0.0      # [m]
     odom_drift_linear: 0.02  # odometry scale error: 2 % of the distance driven ...

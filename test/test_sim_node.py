@@ -83,8 +83,12 @@ def make_sim(executor, **params):
 
     from mdp_planner.nodes.sim_node import SimNode
     # As fast as possible, capped so that this one test executor keeps up with the topics.
+    # The exact (planar) geometry: positions are checked to 1e-6 m, and at 10x real time
+    # with pybullet this one executor's commands reached the sim more than cmd_timeout of
+    # sim time apart (the robot slowed mid-drive; the stack paces at 3x and holds a step
+    # for a late command: max_command_age). The stack's drives run pybullet.
     values = dict(yaml_filename=str(DEFAULT_MAP), start_pose=START, real_time_factor=0.0,
-                  max_real_time_factor=10.0, cmd_timeout=0.5)
+                  max_real_time_factor=10.0, cmd_timeout=0.5, engine='planar')
     values.update(params)
     node = SimNode(parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
     executor.add_node(node)

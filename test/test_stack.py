@@ -193,8 +193,10 @@ def test_start_facing_away_from_a_doorway(executor, tmp_path, turn):
     """
     grid = rooms_and_doors(rows=3, cols=3, seed=0)
     map_path = grid.to_yaml(str(tmp_path / 'office.yaml'))
-    extra = [] if turn == 'rotate_to_heading' else [
-        '-p', 'controller_node:rotate_to_heading_angle:=1.0']
+    # rotate_to_heading_angle and the recovery are pure pursuit's (also TD3's fallback).
+    extra = ['-p', 'controller_node:controller_type:=pure_pursuit']
+    if turn != 'rotate_to_heading':
+        extra += ['-p', 'controller_node:rotate_to_heading_angle:=1.0']
     record, plans, code, out = drive(executor, tmp_path, map_path, (9.375, 9.475, 0.67),
                                      (8.925, 13.575, 1.442), *extra)
     check_arrival(record, code, out)

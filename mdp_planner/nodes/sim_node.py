@@ -190,8 +190,8 @@ class SimNode(ManagedNode):
                   check=check_walkers),
             Param('seed', 0, 'Seed of the lidar noise and of the odometry drift signs',
                   low=0, high=2**31 - 1),
-            Param('engine', 'planar', 'Geometry engine: exact numpy (planar) or pybullet',
-                  choices=('planar', 'bullet')),
+            Param('engine', 'bullet', 'Geometry engine: pybullet (bullet) or exact numpy '
+                  '(planar: faster, for training)', choices=('bullet', 'planar')),
         ], on_change=self.when_configured(self._on_params_changed),
             cross_check=lambda v: None if v['range_min'] < v['range_max']
             else 'range_min must be below range_max')
