@@ -295,3 +295,31 @@ def test_the_record_says_where_and_when_each_contact_was(ros):
         assert 'contact 1 at (1.25, -0.50), heading 0.75 rad' in contacts[0]
     finally:
         monitor.destroy_node()
+
+
+def test_monitor_places_no_blocker_before_sim_node_listens(executor):
+    """A blocker published before sim_node matched ``blockers`` was lost (volatile topic)."""
+    from geometry_msgs.msg import PoseArray
+    from rclpy.node import Node
+
+    from mdp_planner.bringup.monitor import StackMonitor
+    record = RunRecord(map='', start=[0, 0, 0], goal=[1, 0, 0])
+    monitor = StackMonitor(record, demo_blocker=True, namespace='/blocker_probe')
+    plain = StackMonitor(RunRecord(map='', start=[0, 0, 0], goal=[1, 0, 0]),
+                         namespace='/blocker_probe')
+    sim = Node('sim_node', namespace='/blocker_probe')
+    nodes = [monitor, plain, sim]
+    for node in nodes:
+        executor.add_node(node)
+    try:
+        assert 'sim_node' in monitor.missing_goal_listeners()
+        assert 'sim_node' not in plain.missing_goal_listeners()  # no blockers to place
+        sim.create_subscription(PoseArray, 'blockers', lambda _: None, 10)
+        deadline = time.monotonic() + 10.0
+        while 'sim_node' in monitor.missing_goal_listeners() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        assert 'sim_node' not in monitor.missing_goal_listeners()
+    finally:
+        for node in nodes:
+            executor.remove_node(node)
+            node.destroy_node()

@@ -325,10 +325,20 @@ class StackMonitor(Node):
         return self.plan_client.call_async(request)
 
     def missing_goal_listeners(self) -> set:
-        """Names of the nodes that must hear the goal but do not subscribe ``goal_pose`` yet."""
+        """Names of the nodes that must hear the goal but do not listen yet.
+
+        planner_node (and the recorder) on ``goal_pose``; sim_node on ``blockers`` when
+        blockers are to be placed.
+        """
         heard = {info.node_name for info in
                  self.get_subscriptions_info_by_topic(self.goal_pub.topic_name)}
         missing = self.goal_listeners - heard
+        if (self.blockers or self.demo_blocker) and 'sim_node' not in {
+                info.node_name for info in
+                self.get_subscriptions_info_by_topic(self.blocker_pub.topic_name)}:
+            # blockers is volatile: published before sim_node matched it, a blocker was lost
+            # and the robot drove through where it should have been (seen in a test drive).
+            missing.add('sim_node')
         if self.recorder and self.recorder not in {
                 info.node_name for info in self.get_subscriptions_info_by_topic(
                     self.get_namespace().rstrip('/') + '/odom')}:
