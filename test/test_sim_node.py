@@ -59,6 +59,11 @@ class Probe:
         t = self.clock[-1].clock
         return t.sec + 1e-9 * t.nanosec
 
+    def pose_time(self):
+        """Stamp [s] of the latest amcl_pose (the pose :meth:`x` reads)."""
+        t = self.poses[-1].header.stamp
+        return t.sec + 1e-9 * t.nanosec
+
     def odom_time(self):
         """Stamp [s] of the newest odometry (messages may lag the clock a little)."""
         t = self.odom[-1].header.stamp
@@ -116,12 +121,13 @@ def test_drive_clock_watchdog_and_bad_commands(ros, executor, capfd):
     assert (probe.sim_time() - sim0) / (time.monotonic() - wall0) > 3.0
 
     # cmd_vel moves the robot, clamped to 0.22 m/s.
-    x0, t0 = probe.x(), probe.odom_time()
+    x0, t0, tp0 = probe.x(), probe.odom_time(), probe.pose_time()
     assert probe.drive(1.0, 0.0, lambda: probe.odom_time() > t0 + 2.0)
     v = probe.odom[-1].twist.twist.linear.x
     assert v == pytest.approx(0.22, abs=1e-6)
+    # Over the poses' own stamps: the latest amcl_pose can be newer than the latest odom.
     travelled = probe.x() - x0
-    assert 0.3 < travelled <= 0.22 * (probe.odom_time() - t0) + 1e-3
+    assert 0.3 < travelled <= 0.22 * (probe.pose_time() - tp0) + 1e-3
 
     # Silence: the watchdog (0.5 s) stops the robot; commands still queued in the
     # executor when we fell silent may count for a little more sim time.
