@@ -96,7 +96,6 @@ class StackMonitor(Node):
         # Named, not counted: other nodes (navigator_node) subscribe goal_pose too.
         self.goal_listeners = {planner_name} | ({recorder} if recorder else set())
         self.controller_name = controller_name
-        self._controller_since = None  # [s wall] when all but the controller was ready
         # The recorder must also have odom before the robot moves: with a process per node
         # it found the sim's topics seconds after the planner's, and bags lost the start.
         self.recorder = recorder
@@ -104,7 +103,7 @@ class StackMonitor(Node):
         self.pose = None
         self.goal_sent = False
         self._probe = None          # the get_plan Future of the readiness probe
-        self._probe_since = None    # [s wall] when the stack was ready but for the planner
+        self._waits = {}            # what the goal waits for -> [s wall] since; -inf: gave up
         self.done = threading.Event()
         self.failure = ''           # why the run ended without success, once it has
         self.planner_logger = logger_name(self.get_namespace(), planner_name)
@@ -260,12 +259,7 @@ class StackMonitor(Node):
         answer is, the goal goes out next: one the planner rejects is rejected with its
         reason.
         """
-        now = time.monotonic()
-        if self._probe_since is None:
-            self._probe_since = now
-        if now - self._probe_since > PROBE_WAIT:
-            self.get_logger().warning(f'the planner gave no plan in {PROBE_WAIT:.0f} s: '
-                                      'sending the goal anyway')
+        if self._gave_up('planner', f'the planner gave no plan in {PROBE_WAIT:.0f} s'):
             return True
         if self._probe is None:
             self._probe = self._send_probe()
@@ -284,16 +278,22 @@ class StackMonitor(Node):
         if self.controller_name in {info.node_name for info in
                                     self.get_publishers_info_by_topic(topic)}:
             return True
+        return self._gave_up('controller', f'no {self.controller_name} publishes cmd_vel '
+                             f'after {PROBE_WAIT:.0f} s')
+
+    def _gave_up(self, what: str, why: str) -> bool:
+        """True once PROBE_WAIT [s wall] passed since the goal first waited for ``what``.
+
+        Says ``why`` once: the readiness checks run every timer tick until the goal goes.
+        """
         now = time.monotonic()
-        if self._controller_since is None:
-            self._controller_since = now
-        if now - self._controller_since > PROBE_WAIT:
-            if self._controller_since != -math.inf:
-                self.get_logger().warning(f'no {self.controller_name} publishes cmd_vel after '
-                                          f'{PROBE_WAIT:.0f} s: sending the goal anyway')
-            self._controller_since = -math.inf  # said once
-            return True
-        return False
+        since = self._waits.setdefault(what, now)
+        if now - since <= PROBE_WAIT:
+            return False
+        if since != -math.inf:
+            self.get_logger().warning(f'{why}: sending the goal anyway')
+            self._waits[what] = -math.inf
+        return True
 
     def _send_probe(self):
         """Ask for a plan to the goal; the Future of the answer (None: server not up yet)."""
