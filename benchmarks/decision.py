@@ -58,6 +58,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / 'benchmarks' / 'results'
 sys.path.insert(0, str(ROOT))
 
+from mdp_planner import package_paths  # noqa: E402
 from mdp_planner.core.mdp import MDP, policy_iteration, value_iteration  # noqa: E402
 
 SOLVERS = ('value_iteration', 'q_learning')     # part 3 compares these on the same trials
@@ -386,7 +387,6 @@ def print_taxi(result):
 SPEED = 0.22             # [m/s]
 SCAN_PERIOD = 0.1        # [s] sim_node scans at 10 Hz
 BLOCKED_COST = 100.0     # [s] ~ 12 m in, 12 m back and the 1 m longer corridor at 0.22 m/s
-PARAMS_FILE = ROOT / 'config' / 'params.yaml'
 N_BEAMS = 360            # LDS-01-like lidar: 1 degree a beam, 0.12 - 3.5 m
 RANGE_MIN, RANGE_MAX = 0.12, 3.5    # [m]
 DOOR_AHEAD, DOOR_HALF_WIDTH = 1.0, 0.5   # [m] the shut door, seen from the viewpoint
@@ -394,13 +394,8 @@ DOOR_AHEAD, DOOR_HALF_WIDTH = 1.0, 0.5   # [m] the shut door, seen from the view
 
 def shipped_settings():
     """decision_node's settings in config/params.yaml (its section over the shared one)."""
-    import yaml
-
     from mdp_planner.core.decider import DeciderSettings
-    doc = yaml.safe_load(PARAMS_FILE.read_text())
-    values = dict(doc.get('/**', {}).get('ros__parameters', {}))
-    values.update(doc['/**/decision_node']['ros__parameters'])
-    return DeciderSettings.from_dict(values)
+    return DeciderSettings.from_dict(package_paths.shipped_parameters('decision_node'))
 
 
 def shipped_config():
@@ -618,8 +613,7 @@ DOUBTED_BELIEFS = (0.02, 0.05, 0.3, 0.6)    # open-belief of the doubted edges
 def stack_roadmap(name):
     """The roadmap map_node builds on ``config/maps/<name>.yaml`` (cached)."""
     from mdp_planner.core.occupancy import OccupancyGrid
-    from mdp_planner.core.roadmap import build_prm
-    from mdp_planner.nodes.map_node import auto_samples
+    from mdp_planner.core.roadmap import auto_samples, build_prm
     grid = OccupancyGrid.from_yaml(str(ROOT / 'config' / 'maps' / f'{name}.yaml'))
     settings = shipped_settings()
     n = auto_samples(grid, settings.robot_radius, settings.allow_unknown)

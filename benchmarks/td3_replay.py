@@ -3,8 +3,9 @@
 Takes ``benchmarks/stack.py``'s start/goal pairs (same maps, seeds and distances), plans
 them as planner_node does (map_node's PRM, ``GlobalPlanner`` with config/params.yaml's
 settings; decision_node passes the plan on as the route), and drives each plan in the
-planar simulation with exactly controller_node's control step (:class:`NodeController`,
-a copy of ``ControllerNode._control_step`` without ROS) at its 10 Hz, for TD3 and for
+planar simulation with controller_node's control step
+(:class:`~mdp_planner.core.local_control.LocalController` at the node's config/params.yaml
+settings and control rate), for TD3 and for
 pure pursuit. Prints the time ratio (drive time / (plan length / 0.22 m/s)) as the stack
 benchmark does, and the time per phase (start: until the robot is within 0.5 rad of the
 path direction and has moved 0.3 m along it; goal: the last 0.6 m of the path; middle: the
@@ -39,13 +40,12 @@ import torch  # noqa: E402
 from mdp_planner import package_paths  # noqa: E402
 from mdp_planner.core.global_planner import GlobalPlanner, PlanSettings  # noqa: E402
 from mdp_planner.core.maps import rooms_and_doors  # noqa: E402
-from mdp_planner.core.observation import (ObservationConfig, action_to_command,  # noqa: E402
-                                          build_observation)
+from mdp_planner.core.local_control import (ControlSettings, LocalController,  # noqa: E402
+                                            ScanLayout)
+from mdp_planner.core.observation import ObservationConfig  # noqa: E402
 from mdp_planner.core.occupancy import OccupancyGrid  # noqa: E402
 from mdp_planner.core.polyline import path_length  # noqa: E402
-from mdp_planner.core.pure_pursuit import PathTracker, PurePursuit, to_robot_frame  # noqa
-from mdp_planner.core.roadmap import (DEFAULT_SAMPLER, NARROW_FRACTION,  # noqa: E402
-                                      PASSAGE_WIDTH, build_prm)
+from mdp_planner.core.roadmap import RoadmapSettings, build_roadmap  # noqa: E402
 from mdp_planner.sim.world import LidarConfig, RobotConfig, World  # noqa: E402
 from mdp_planner.tools.scenarios import sample_start_goal  # noqa: E402
 
@@ -54,24 +54,6 @@ MAP_NAMES = ('tb3_sandbox', 'depot', 'warehouse', 'office')
 MAX_SPEED = 0.22
 STOPPED_SPEED = 0.02  # monitor: at rest below this
 ARRIVE_TOLERANCE = 0.3  # monitor's goal_tolerance
-
-# controller_node's constants and defaults (config/params.yaml)
-TRAVEL_CONE = math.radians(35.0)
-BODY_MARGIN = 0.02
-LOOKAHEAD_PER_CLEARANCE = 1.5
-RECOVERY_SPEED = 0.25
-RECOVERY_TURN_GAIN = 1.5
-RECOVERY_SPIN = 0.5
-NODE_PARAMS = dict(lookahead=0.6, goal_tolerance=0.15, max_linear_speed=0.22,
-                   max_angular_speed=2.84, max_angular_accel=3.2, safety_distance=0.2,
-                   footprint_radius=0.105, rotate_to_heading_angle=0.4,
-                   recovery_lookahead=0.25, recovery_distance=1.0, control_rate=10.0)
-
-
-def auto_samples(grid, robot_radius=0.2, allow_unknown=False):
-    """Roadmap milestones as map_node picks them (imported lazily: it imports rclpy)."""
-    from mdp_planner.nodes.map_node import auto_samples as f
-    return f(grid, robot_radius, allow_unknown)
 
 
 def load_maps(names, seed=0):
@@ -88,123 +70,24 @@ def load_maps(names, seed=0):
 
 
 def make_planner(grid, seed=0):
-    """A GlobalPlanner with map_node's roadmap (its defaults, config/params.yaml)."""
-    n = auto_samples(grid)
-    roadmap = build_prm(grid, n_samples=n, k=10, robot_radius=0.2, seed=seed,
-                        connection='knn', sampler=DEFAULT_SAMPLER, max_edge_length=5.0,
-                        allow_unknown=False, narrow_fraction=NARROW_FRACTION,
-                        passage_width=PASSAGE_WIDTH, cache=True)
+    """A GlobalPlanner with map_node's roadmap (its config/params.yaml settings)."""
+    values = dict(package_paths.shipped_parameters('map_node'), seed=seed)
     planner = GlobalPlanner()
     planner.set_map(grid)
-    planner.set_roadmap(roadmap)
+    planner.set_roadmap(build_roadmap(grid, RoadmapSettings.from_dict(values)))
     return planner
 
 
-class NodeController:
-    """controller_node's control step (``ControllerNode._control_step``) without ROS."""
+def node_controller(kind, model=None, params=None):
+    """controller_node's control step at its config/params.yaml settings (and ``params``).
 
-    def __init__(self, kind, model=None, params=None, turn_in_place=None):
-        self.kind = kind
-        self.model = model
-        self.p = dict(NODE_PARAMS, **(params or {}))
-        self.cfg = ObservationConfig.from_dict(model.metadata.get('obs')) if model \
-            else ObservationConfig()
-        self.turn_in_place = turn_in_place  # [rad] or None: the tried rotation shim
-        self.binner = None
-        self.log = []
-
-    def set_path(self, points, scan_angles, range_min):
-        p = self.p
-        self.tracker = PathTracker(points)
-        self.pursuit = PurePursuit(p['lookahead'], p['max_linear_speed'],
-                                   p['max_angular_speed'], p['goal_tolerance'],
-                                   rotate_angle=p['rotate_to_heading_angle'],
-                                   max_angular_accel=p['max_angular_accel'])
-        self.pursuit.set_path(points)
-        self.pursuit.tracker = self.tracker
-        self.careful_until = 0.0
-        self.arrived = False
-        self.angles = np.asarray(scan_angles, dtype=np.float64)
-        self.off = np.abs(np.angle(np.exp(1j * self.angles)))
-        self.range_min = range_min
-        self.binner = self.cfg.binner(self.angles, range_min)
-
-    # -- helpers as in the node
-    def _readings(self, ranges):
-        valid = np.isfinite(ranges) & (ranges >= self.range_min)
-        return ranges[valid], self.off[valid]
-
-    def _obstacle_within(self, ranges, backward=False):
-        d = self.p['safety_distance']
-        if d <= 0.0:
-            return False
-        r, off = self._readings(ranges)
-        rel = math.pi - off if backward else off
-        body = self.p['footprint_radius'] + BODY_MARGIN
-        return bool(np.any(((rel <= TRAVEL_CONE) & (r < d))
-                           | ((rel < 0.5 * math.pi) & (r < body))))
-
-    def _regulated_lookahead(self, ranges):
-        p = self.p
-        r, off = self._readings(ranges)
-        front = off < 0.5 * math.pi
-        if not front.any():
-            return p['lookahead']
-        near = float(r[front].min())
-        return min(p['lookahead'], max(p['recovery_lookahead'], LOOKAHEAD_PER_CLEARANCE * near))
-
-    def _nearest_reading_angle(self, ranges):
-        valid = np.isfinite(ranges) & (ranges >= self.range_min)
-        if not valid.any():
-            return 0.0
-        return float(np.angle(np.exp(1j * self.angles[valid][np.argmin(ranges[valid])])))
-
-    def _recovery(self, pose, ranges):
-        p = self.p
-        self.careful_until = self.tracker.progress + p['recovery_distance']
-        if self._obstacle_within(ranges, backward=True):
-            return 0.0, -math.copysign(RECOVERY_SPIN, self._nearest_reading_angle(ranges))
-        target = to_robot_frame(self.tracker.lookahead_point(pose[:2], p['recovery_lookahead']),
-                                pose)
-        bearing = math.atan2(target[1], target[0])
-        return -RECOVERY_SPEED * p['max_linear_speed'], RECOVERY_TURN_GAIN * bearing
-
-    def step(self, pose, vel, ranges):
-        """One control step: the (v, omega) the node publishes (zeros once arrived)."""
-        p = self.p
-        if self.arrived:
-            return 0.0, 0.0, 'arrived'
-        goal = self.tracker.goal
-        if math.hypot(goal[0] - pose[0], goal[1] - pose[1]) <= p['goal_tolerance']:
-            self.arrived = True
-            return 0.0, 0.0, 'arrived'
-        ranges = np.asarray(ranges, dtype=np.float64)
-        careful = self.tracker.progress < self.careful_until
-        mode = 'pp'
-        if self.kind == 'td3' and not careful:
-            target = to_robot_frame(self.tracker.lookahead_point(pose[:2], p['lookahead']),
-                                    pose)
-            bearing = math.atan2(target[1], target[0])
-            if self.turn_in_place is not None and abs(bearing) > self.turn_in_place:
-                rate = min(p['max_angular_speed'],
-                           math.sqrt(2.0 * p['max_angular_accel'] * abs(bearing)))
-                v, omega, mode = 0.0, math.copysign(rate, bearing), 'spin'
-            else:
-                obs = build_observation(ranges, None, target, vel[0], vel[1], self.cfg,
-                                        binner=self.binner)
-                action, _ = self.model.predict(obs, deterministic=True)
-                v, omega = action_to_command(action, self.cfg.max_linear, self.cfg.max_angular)
-                mode = 'td3'
-        else:
-            self.pursuit.lookahead = (p['recovery_lookahead'] if careful
-                                      else self._regulated_lookahead(ranges))
-            v, omega = self.pursuit.command(pose)
-        if v > 0.0 and self._obstacle_within(ranges):
-            v, omega = self._recovery(pose, ranges)
-            mode = 'safety'
-        v = min(max(v, -p['max_linear_speed']), p['max_linear_speed'])
-        omega = min(max(omega, -p['max_angular_speed']), p['max_angular_speed'])
-        return v, omega, mode
+    Returns ``(LocalController, control period [s])``; ``kind`` is 'td3' or 'pure_pursuit'.
+    """
+    values = dict(package_paths.shipped_parameters('controller_node'), **(params or {}))
+    local = LocalController(ControlSettings.from_dict(values))
+    if kind == 'td3':
+        local.set_policy(model, ObservationConfig.from_dict(model.metadata.get('obs')))
+    return local, 1.0 / float(values['control_rate'])
 
 
 def path_heading(tracker):
@@ -219,13 +102,17 @@ def path_heading(tracker):
 
 def drive(grid, start, plan, controller, timeout=90.0, engine='planar', scan_delay=0,
           cmd_delay=0, drift=0.0):
-    """Drive ``plan`` from ``start``; returns a dict with the time and per-phase figures."""
+    """Drive ``plan`` from ``start``: a dict with the time and per-phase figures.
+
+    ``controller`` is ``(LocalController, control period [s])``, as :func:`node_controller`.
+    """
+    controller, period = controller
     robot, lidar = RobotConfig(), LidarConfig()
     world = World(grid, robot, lidar, physics_dt=0.01, engine=engine)
     world.reset(start)
-    controller.set_path(plan, lidar.angles, lidar.range_min)
+    layout = ScanLayout(lidar.angles, lidar.range_min)
+    controller.set_path(plan)
     tracker = controller.tracker
-    period = 1.0 / controller.p['control_rate']
     n_sub = int(round(period / world.physics_dt))
     scans = deque(maxlen=scan_delay + 1)
     cmds = deque([(0.0, 0.0)] * cmd_delay, maxlen=cmd_delay + 1)
@@ -243,7 +130,7 @@ def drive(grid, start, plan, controller, timeout=90.0, engine='planar', scan_del
         scans.append(world.scan())
         ranges = scans[0]
         vel = (world.v * (1 + drift), world.omega * (1 + drift))
-        v, omega, mode = controller.step(pose, vel, ranges)
+        v, omega, mode = controller.step(pose, vel, ranges, layout)
         modes[mode] = modes.get(mode, 0) + 1
         cmds.append((v, omega))
         world.set_command(*cmds[0])
@@ -322,8 +209,6 @@ def main():
     ap.add_argument('--scan-delay', type=int, default=0)
     ap.add_argument('--cmd-delay', type=int, default=0)
     ap.add_argument('--drift', type=float, default=0.0, help='odometry twist scale error')
-    ap.add_argument('--turn-in-place', type=float, default=None,
-                    help='TD3: turn on the spot above this bearing [rad] (the tried shim)')
     ap.add_argument('--lookahead', type=float, default=None)
     ap.add_argument('--goal-tolerance', type=float, default=None)
     ap.add_argument('--out', default=None, help='JSON of the rows (traces left out)')
@@ -344,8 +229,7 @@ def main():
     for name, grid, i, start, goal, plan in scen:
         line = [f'{name:12s} {i:2d} plan {path_length(plan):5.2f} m']
         for c in results:
-            ctl = NodeController(c, model if c == 'td3' else None, params,
-                                 turn_in_place=args.turn_in_place if c == 'td3' else None)
+            ctl = node_controller(c, model, params)
             res = drive(grid, start, plan, ctl, engine=args.engine,
                         scan_delay=args.scan_delay, cmd_delay=args.cmd_delay,
                         drift=args.drift)

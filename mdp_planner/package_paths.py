@@ -43,6 +43,15 @@ def default_params() -> Path:
     return config_path('params.yaml')
 
 
+def shipped_parameters(node: str) -> dict:
+    """``node``'s values in :func:`default_params`: the shared ``/**`` section, its own over it."""
+    import yaml
+    doc = yaml.safe_load(default_params().read_text())
+    values = dict(doc.get('/**', {}).get('ros__parameters', {}))
+    values.update(doc.get(f'/**/{node}', {}).get('ros__parameters', {}))
+    return values
+
+
 def shipped_model() -> Path:
     """The shipped TD3 local controller (package data), what ``train`` writes by default."""
     return Path(__file__).resolve().parent / 'models' / 'local_controller_td3.pt'

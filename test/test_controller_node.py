@@ -142,7 +142,7 @@ def test_straight_route_arrives_and_stops(ros, executor, controller):
     assert spin_until(executor, lambda: probe.odom and probe.poses and ctrl._scan is not None)
     probe.send_route([START[:2], GOAL])
     tol = ctrl.params['goal_tolerance']
-    assert spin_until(executor, lambda: ctrl._arrived, timeout=30.0), probe.pose()
+    assert spin_until(executor, lambda: ctrl.local.arrived, timeout=30.0), probe.pose()
     n_cmds = len(probe.cmds)
     # Let the robot come to rest (acceleration limits) and check it stays stopped.
     spin_until(executor, lambda: False, timeout=1.0)
@@ -170,7 +170,7 @@ def test_empty_route_stops_the_robot(ros, executor):
     assert probe.speed() < 1e-6
     x, _ = probe.pose()
     assert x < GOAL[0] - 0.2, 'it stopped on the way, not at the goal'
-    assert not ctrl._arrived and ctrl._tracker is None
+    assert not ctrl.local.arrived and ctrl.local.tracker is None
 
 
 def test_nan_odometry_and_silence_stop_it(ros, executor, capfd):
@@ -195,13 +195,13 @@ def test_plan_is_followed_until_a_route_arrives(ros, executor):
     ctrl = make_controller(executor, sim_time=False, controller_type='pure_pursuit')
     probe = Probe(executor)
     probe.plan_pub.publish(probe.path([[0.0, 0.0], [0.0, 2.0]]))  # latched: to the left
-    assert spin_until(executor, lambda: ctrl._tracker is not None)
+    assert spin_until(executor, lambda: ctrl.local.tracker is not None)
     assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds and probe.cmds[-1].angular.z > 0)
     probe.send_route([[0.0, 0.0], [0.0, -2.0]])  # to the right
     assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds[-1].angular.z < 0)
     probe.plan_pub.publish(probe.path([[0.0, 0.0], [0.0, 2.0]]))
     spin_until(executor, lambda: False, timeout=0.3)
-    assert np.allclose(ctrl._tracker.goal, [0.0, -2.0]), 'a route wins over later plans'
+    assert np.allclose(ctrl.local.tracker.goal, [0.0, -2.0]), 'a route wins over later plans'
 
 
 def test_a_controller_matched_late_gets_the_route_in_force(ros, executor):
@@ -211,8 +211,8 @@ def test_a_controller_matched_late_gets_the_route_in_force(ros, executor):
     probe.plan_pub.publish(probe.path([[0.0, 0.0], [0.0, 2.0]]))
     probe.route_pub.publish(probe.path([[0.0, 0.0], [0.0, -2.0]]))
     ctrl = make_controller(executor, sim_time=False, controller_type='pure_pursuit')
-    assert spin_until(executor, lambda: ctrl._tracker is not None
-                      and np.allclose(ctrl._tracker.goal, [0.0, -2.0]))
+    assert spin_until(executor, lambda: ctrl.local.tracker is not None
+                      and np.allclose(ctrl.local.tracker.goal, [0.0, -2.0]))
 
 
 def test_after_an_empty_plan_a_route_heard_before_its_plan_is_followed(ros, executor):
@@ -222,28 +222,28 @@ def test_after_an_empty_plan_a_route_heard_before_its_plan_is_followed(ros, exec
     probe = Probe(executor)
     stale = probe.path([[0.0, 0.0], [0.0, -2.0]])
     probe.send_route([[0.0, 0.0], [0.0, -2.0]])
-    assert spin_until(executor, lambda: ctrl._tracker is not None)
+    assert spin_until(executor, lambda: ctrl.local.tracker is not None)
     probe.plan_pub.publish(probe.path([]))             # the goal is cleared
-    assert spin_until(executor, lambda: ctrl._tracker is None)
+    assert spin_until(executor, lambda: ctrl.local.tracker is None)
     probe.route_pub.publish(stale)                      # late: the cleared goal's route
     plan = probe.path([[0.0, 0.0], [2.0, 0.0]])
     route = probe.path([[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]])   # made after the plan
     probe.route_pub.publish(route)
     spin_until(executor, lambda: False, timeout=0.3)
-    assert ctrl._tracker is None, 'a route followed while the plan is empty'
+    assert ctrl.local.tracker is None, 'a route followed while the plan is empty'
     probe.plan_pub.publish(plan)
-    assert spin_until(executor, lambda: ctrl._tracker is not None)
-    assert np.allclose(ctrl._tracker.points, [[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]])
+    assert spin_until(executor, lambda: ctrl.local.tracker is not None)
+    assert np.allclose(ctrl.local.tracker.points, [[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]])
     # A route made before the plan it meets is not that plan's.
     probe.plan_pub.publish(probe.path([]))
-    assert spin_until(executor, lambda: ctrl._tracker is None)
+    assert spin_until(executor, lambda: ctrl.local.tracker is None)
     older = probe.path([[0.0, 0.0], [0.0, 2.0]])
     newer_plan = probe.path([[0.0, 0.0], [-2.0, 0.0]])
     probe.route_pub.publish(older)
     spin_until(executor, lambda: False, timeout=0.3)
     probe.plan_pub.publish(newer_plan)
     spin_until(executor, lambda: False, timeout=0.3)
-    assert ctrl._tracker is None or not np.allclose(ctrl._tracker.goal, [0.0, 2.0])
+    assert ctrl.local.tracker is None or not np.allclose(ctrl.local.tracker.goal, [0.0, 2.0])
 
 
 def test_safety_distance_stops_forward_motion(ros, executor):
@@ -257,7 +257,7 @@ def test_safety_distance_stops_forward_motion(ros, executor):
     close[355:] = close[:5] = 0.25  # a wall 0.25 m straight ahead: it backs off slowly
     assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds[-1].linear.x < 0.0, scan=close)
     assert probe.cmds[-1].linear.x >= -0.1 * ctrl.params['max_linear_speed'] * 3
-    assert ctrl._careful_until > 0.0, 'the path ahead is tracked on the short lookahead'
+    assert ctrl.local.careful_until > 0.0, 'the path ahead is tracked on the short lookahead'
     boxed = close.copy()
     boxed[175:185] = 0.25  # and one behind: it stays where it is
     assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds[-1].linear.x == 0.0, scan=boxed)
@@ -276,7 +276,7 @@ def test_recovers_from_a_safety_stop_beside_a_doorway(ros, executor):
     assert feed(probe, (0.0, 0.0, 0.0), lambda: probe.cmds and probe.cmds[-1].linear.x < 0,
                 scan=jamb)
     assert probe.cmds[-1].angular.z > 0.0, 'turns toward the path while backing off'
-    assert ctrl._careful_until > ctrl._tracker.progress
+    assert ctrl.local.careful_until > ctrl.local.tracker.progress
     # Clear of the jamb: on along the path, steering onto it.
     assert feed(probe, (-0.05, 0.0, 0.0), lambda: probe.cmds[-1].linear.x > 0.0)
     assert probe.cmds[-1].angular.z > 0.0
@@ -324,8 +324,9 @@ def test_missing_or_corrupt_model_falls_back_to_pure_pursuit(ros, executor, tmp_
     from sensor_msgs.msg import LaserScan
     scan = LaserScan(angle_min=0.0, angle_increment=2 * math.pi / 360, range_min=0.12,
                      range_max=3.5, ranges=list(np.linspace(0.5, 3.0, 360)))
-    ctrl._scan, ctrl._vel = scan, (0.1, 0.2)
-    v, omega = ctrl._td3_command((0.5, 0.1))
+    ctrl._scan = scan
+    ranges, layout = ctrl._scan_arrays()
+    v, omega = ctrl.local.policy_command(ranges, layout, (0.5, 0.1), (0.1, 0.2))
     assert 0.0 <= v <= 0.22 and abs(omega) <= 2.84
 
 
@@ -366,7 +367,7 @@ def test_observation_equals_the_training_environment_s(ros, executor):
         if terminated or truncated:
             break
     assert step >= 10 and moving >= 5
-    assert ctrl.params['lookahead'] == env.lookahead == ctrl.obs_config.lookahead
+    assert ctrl.params['lookahead'] == env.lookahead == ctrl.local.obs_config.lookahead
 
 
 ORIGIN = (0.0, 0.0, 0.0)  # [m, m, rad] the robot's pose in the tests without sim_node
@@ -436,7 +437,7 @@ def test_huge_coordinates_are_rejected_and_commands_stay_finite(ros, executor, c
     feed(probe, pose, lambda: False, timeout=0.5)
     probe.send_route([[1e308, 1e308], [-1e308, -1e308]])
     feed(probe, pose, lambda: False, timeout=0.5)
-    assert ctrl._tracker is None and all_finite_within(probe.cmds)
+    assert ctrl.local.tracker is None and all_finite_within(probe.cmds)
     err = capfd.readouterr().err
     assert 'dropped plan: position out of range' in err
     assert 'dropped route: position out of range' in err
@@ -444,10 +445,10 @@ def test_huge_coordinates_are_rejected_and_commands_stay_finite(ros, executor, c
     assert feed(probe, pose, lambda: probe.cmds and probe.cmds[-1].linear.x > 0)
     probe.send_route([[0.0, 0.0], [1e8, 0.0]])  # never half-applied: the old route stays
     feed(probe, pose, lambda: False, timeout=0.3)
-    assert np.allclose(ctrl._tracker.goal, [3.0, 0.0])
+    assert np.allclose(ctrl.local.tracker.goal, [3.0, 0.0])
     assert feed(probe, (1e308, -1e308, 0.0), lambda: probe.cmds[-1].linear.x == 0.0)
     assert 'dropped odom: position out of range' in capfd.readouterr().err
-    assert np.allclose(ctrl._tracker.goal, [3.0, 0.0])
+    assert np.allclose(ctrl.local.tracker.goal, [3.0, 0.0])
     assert feed(probe, pose, lambda: probe.cmds[-1].linear.x > 0)
     assert all_finite_within(probe.cmds)
 
@@ -457,16 +458,16 @@ def test_last_guard_stops_on_a_non_finite_or_failing_control_step(ros, executor,
     """Whatever the controller computes, what goes out is finite and within the limits."""
     ctrl, probe = driving(executor, 'pure_pursuit')
     pose = ORIGIN
-    monkeypatch.setattr(ctrl._pursuit, 'command', lambda pose: (0.1, math.nan))
+    monkeypatch.setattr(ctrl.local.pursuit, 'command', lambda pose: (0.1, math.nan))
     assert feed(probe, pose, lambda: probe.cmds[-1].linear.x == 0.0)
     assert 'non-finite command' in capfd.readouterr().err
-    monkeypatch.setattr(ctrl._pursuit, 'command', lambda pose: (9.0, -90.0))
+    monkeypatch.setattr(ctrl.local.pursuit, 'command', lambda pose: (9.0, -90.0))
     assert feed(probe, pose, lambda: probe.cmds[-1].linear.x > 0)
     assert probe.cmds[-1].linear.x == 0.22 and probe.cmds[-1].angular.z == -2.84
 
     def fail(pose):
         raise ZeroDivisionError('float division by zero')
-    monkeypatch.setattr(ctrl._pursuit, 'command', fail)
+    monkeypatch.setattr(ctrl.local.pursuit, 'command', fail)
     assert feed(probe, pose, lambda: probe.cmds[-1].linear.x == 0.0)
     assert 'control step failed: ZeroDivisionError' in capfd.readouterr().err
     monkeypatch.undo()

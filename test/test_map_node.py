@@ -280,17 +280,17 @@ def test_n_samples_applies_only_when_not_by_area(executor, tmp_path):
     path = small_map(tmp_path, 'room')
     by_area = make_map_node(executor, yaml_filename=path, use_cache=False)
     assert spin_until(executor, lambda: by_area.roadmap is not None, timeout=20.0)
-    from mdp_planner.nodes.map_node import N_SAMPLES, auto_samples
-    assert by_area.get_parameter('n_samples').value == N_SAMPLES
+    from mdp_planner.core.roadmap import RoadmapSettings, auto_samples
+    assert by_area.get_parameter('n_samples').value == RoadmapSettings.n_samples
     want = auto_samples(OccupancyGrid.from_yaml(path), 0.2, False)
-    assert want != N_SAMPLES and by_area.roadmap.n_nodes == want
+    assert want != RoadmapSettings.n_samples and by_area.roadmap.n_nodes == want
     assert by_area.set_parameters([Parameter('n_samples_by_area', value=False),
                                    Parameter('n_samples', value=500)])[0].successful
     assert spin_until(executor, lambda: by_area.roadmap.n_nodes == 500, timeout=20.0)
 
 
 def test_auto_sample_count_grows_with_free_area():
-    from mdp_planner.nodes.map_node import AUTO_RANGE, auto_samples
+    from mdp_planner.core.roadmap import AUTO_RANGE, auto_samples
     small = auto_samples(OccupancyGrid.from_yaml(str(DEFAULT_MAP)), 0.2, False)
     large = auto_samples(OccupancyGrid.from_yaml(str(MAPS / 'warehouse.yaml')), 0.2, False)
     assert AUTO_RANGE[0] <= small < large <= AUTO_RANGE[1]

@@ -10,9 +10,8 @@ from conftest import DEFAULT_MAP
 
 from mdp_planner.core.decider import Decider, DeciderSettings
 from mdp_planner.core.occupancy import OccupancyGrid
-from mdp_planner.core.roadmap import build_prm
+from mdp_planner.core.roadmap import auto_samples, build_prm
 from mdp_planner.core.route_mdp import RouteMDP
-from mdp_planner.nodes.map_node import auto_samples
 
 SCAN_PERIOD = 0.1          # [s] sim_node scans at 10 Hz
 SCENARIOS = 8

@@ -2,11 +2,13 @@
 
 A :class:`Roadmap` is an undirected graph of collision-free milestones in the map frame
 [m] joined by straight, collision-free edges; :func:`build_prm` builds one on the grid
-inflated by the robot radius and can cache it on disk.
+inflated by the robot radius and can cache it on disk; :func:`build_roadmap` builds the
+one map_node publishes, from its :class:`RoadmapSettings`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -32,6 +34,8 @@ BRIDGE_K_FACTOR = 3  # milestones outside the largest component try this many ti
 SAMPLER_ROUNDS = 20  # batches a rejection sampler (gaussian, bridge) may draw
 CACHE_VERSION = 1  # bump when build_prm changes what it builds for the same parameters
 CACHE_MAX_FILES = 64  # roadmaps kept in a cache directory; the least recently used go
+AUTO_PER_SQRT_M2 = 200.0  # milestones per sqrt(m^2) of free space (n_samples_by_area)
+AUTO_RANGE = (300, 20000)  # milestone count limits of n_samples_by_area
 
 
 def default_cache_dir() -> str:
@@ -235,6 +239,55 @@ class Roadmap:
 
 
 # ---------------------------------------------------------------------- build
+@dataclasses.dataclass(frozen=True)
+class RoadmapSettings:
+    """What map_node's roadmap is built by; its parameters of the same names."""
+
+    robot_radius: float = 0.2          # [m] obstacles are inflated by this
+    allow_unknown: bool = False        # milestones and edges may lie in unknown cells
+    n_samples_by_area: bool = True     # milestones: AUTO_PER_SQRT_M2 x sqrt(free m^2)
+    n_samples: int = 2000              # milestones when n_samples_by_area is false
+    k_neighbors: int = 10              # neighbours per milestone (knn)
+    connection: str = 'knn'            # one of CONNECTIONS
+    sampler: str = DEFAULT_SAMPLER     # one of SAMPLERS
+    narrow_fraction: float = NARROW_FRACTION
+    passage_width: float = PASSAGE_WIDTH  # [m]
+    max_edge_length: float = 5.0       # [m]
+    seed: int = 0
+    use_cache: bool = True             # reuse a roadmap built before (default_cache_dir)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> 'RoadmapSettings':
+        """Settings from a parameter dict; names that are not settings are ignored."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in values.items() if k in names})
+
+
+def auto_samples(grid: OccupancyGrid, robot_radius: float, allow_unknown: bool) -> int:
+    """Milestone count that grows with the square root of the free area [m^2].
+
+    Large maps are mostly open space where few milestones do; small maps need a dense
+    roadmap so the decision layer has detours (tb3_sandbox: ~14 m^2 -> 740, warehouse:
+    ~1200 m^2 -> 6900).
+    """
+    free = grid.inflate(robot_radius, allow_unknown).free_mask(allow_unknown).sum()
+    area = float(free) * grid.resolution ** 2
+    return int(np.clip(AUTO_PER_SQRT_M2 * np.sqrt(area), *AUTO_RANGE))
+
+
+def build_roadmap(grid: OccupancyGrid, settings: RoadmapSettings = RoadmapSettings(),
+                  cache_dir=None) -> Roadmap:
+    """The roadmap map_node builds on ``grid`` (the raw map) with ``settings``."""
+    s = settings
+    n = (auto_samples(grid, s.robot_radius, s.allow_unknown) if s.n_samples_by_area
+         else s.n_samples)
+    return build_prm(grid, n_samples=n, k=s.k_neighbors, robot_radius=s.robot_radius,
+                     seed=s.seed, connection=s.connection, sampler=s.sampler,
+                     max_edge_length=s.max_edge_length, allow_unknown=s.allow_unknown,
+                     narrow_fraction=s.narrow_fraction, passage_width=s.passage_width,
+                     cache=s.use_cache, cache_dir=cache_dir)
+
+
 def prm_star_k(n: int, dim: int = 2) -> int:
     """PRM* neighbour count k(n) = ceil(e (1 + 1/d) ln n) (Karaman & Frazzoli 2011)."""
     return max(1, int(math.ceil(math.e * (1.0 + 1.0 / dim) * math.log(max(n, 2)))))

@@ -25,8 +25,9 @@ from rclpy.clock import Clock, ClockType
 from sensor_msgs.msg import LaserScan
 
 from mdp_planner import package_paths
-from mdp_planner.core.observation import ObservationConfig, action_to_command, build_observation
-from mdp_planner.core.pure_pursuit import PathTracker, PurePursuit, to_robot_frame
+from mdp_planner.core.local_control import (TRAVEL_CONE, ControlSettings, LocalController,
+                                            ScanLayout)
+from mdp_planner.core.observation import ObservationConfig
 from mdp_planner.nodes import localization
 from mdp_planner.nodes.conversions import msg_to_points
 from mdp_planner.nodes.lifecycle import ManagedNode
@@ -39,12 +40,6 @@ from mdp_planner.nodes.validation import DropLog, check_frame, check_laser_scan,
 if TYPE_CHECKING:
     from mdp_planner.core.td3 import TD3
 
-TRAVEL_CONE = math.radians(35.0)  # [rad] half-angle of the "direction of travel" for safety
-BODY_MARGIN = 0.02           # [m] beyond the footprint: a reading this close is a contact
-LOOKAHEAD_PER_CLEARANCE = 1.5  # pure pursuit looks ahead at most this times the clearance
-RECOVERY_SPEED = 0.25        # backing-off speed as a fraction of max_linear_speed
-RECOVERY_TURN_GAIN = 1.5     # [1/s] turn rate per radian of bearing to the path, backing off
-RECOVERY_SPIN = 0.5          # [rad/s] boxed in ahead and behind: turn in place at this rate
 WATCHDOG_PERIOD = 0.25       # [s wall] how often the wall-clock watchdog looks
 WATCHDOG_MIN_SILENCE = 1.0   # [s wall] odometry silence that always stops the robot
 
@@ -58,31 +53,35 @@ class ControllerNode(ManagedNode):
 
     def __init__(self, **kwargs):
         super().__init__('controller_node', **kwargs)
+        d = ControlSettings()
         self.params = ParameterSet(self, [
             Param('controller_type', 'td3', 'Learned TD3 actor or the classical pure pursuit',
                   choices=('td3', 'pure_pursuit')),
             Param('model_path', '', 'TD3 model file; empty = the model shipped in the package'),
-            Param('lookahead', 0.6, 'Distance ahead on the path of the point steered to [m]',
-                  low=0.05, high=5.0),
-            Param('goal_tolerance', 0.15, 'Stop within this distance of the goal [m]',
-                  low=0.01, high=2.0),
-            Param('max_linear_speed', 0.22, 'Forward speed limit [m/s]', low=0.0, high=5.0),
-            Param('max_angular_speed', 2.84, 'Turn rate limit [rad/s]', low=0.0, high=20.0),
-            Param('max_angular_accel', 3.2, "The robot's angular acceleration limit [rad/s^2]: "
-                  'turns on the spot slow down in time to end facing the path',
-                  low=0.01, high=100.0),
-            Param('safety_distance', 0.2, 'A scan reading closer than this [m] within '
-                  f'{math.degrees(TRAVEL_CONE):.0f} deg of the direction of travel stops '
-                  'forward motion (0 disables)', low=0.0, high=5.0),
-            Param('footprint_radius', 0.105, 'Radius of the robot body [m] (TurtleBot3 '
-                  'Burger: 0.105)', low=0.01, high=5.0),
-            Param('rotate_to_heading_angle', 0.4, 'Pure pursuit turns on the spot while the '
-                  'lookahead point is further off the heading than this [rad] (an arc from a '
-                  'larger bearing swings wide of the path)', low=0.05, high=math.pi),
-            Param('recovery_lookahead', 0.25, 'Lookahead [m] of the pure pursuit that tracks '
-                  'the path after a safety stop', low=0.05, high=5.0),
-            Param('recovery_distance', 1.0, 'Path length [m] tracked with the short lookahead '
-                  'after a safety stop', low=0.0, high=100.0),
+            Param('lookahead', d.lookahead, 'Distance ahead on the path of the point steered '
+                  'to [m]', low=0.05, high=5.0),
+            Param('goal_tolerance', d.goal_tolerance, 'Stop within this distance of the goal '
+                  '[m]', low=0.01, high=2.0),
+            Param('max_linear_speed', d.max_linear_speed, 'Forward speed limit [m/s]',
+                  low=0.0, high=5.0),
+            Param('max_angular_speed', d.max_angular_speed, 'Turn rate limit [rad/s]',
+                  low=0.0, high=20.0),
+            Param('max_angular_accel', d.max_angular_accel, "The robot's angular acceleration "
+                  'limit [rad/s^2]: turns on the spot slow down in time to end facing the '
+                  'path', low=0.01, high=100.0),
+            Param('safety_distance', d.safety_distance, 'A scan reading closer than this [m] '
+                  f'within {math.degrees(TRAVEL_CONE):.0f} deg of the direction of travel '
+                  'stops forward motion (0 disables)', low=0.0, high=5.0),
+            Param('footprint_radius', d.footprint_radius, 'Radius of the robot body [m] '
+                  '(TurtleBot3 Burger: 0.105)', low=0.01, high=5.0),
+            Param('rotate_to_heading_angle', d.rotate_to_heading_angle, 'Pure pursuit turns on '
+                  'the spot while the lookahead point is further off the heading than this '
+                  '[rad] (an arc from a larger bearing swings wide of the path)',
+                  low=0.05, high=math.pi),
+            Param('recovery_lookahead', d.recovery_lookahead, 'Lookahead [m] of the pure '
+                  'pursuit that tracks the path after a safety stop', low=0.05, high=5.0),
+            Param('recovery_distance', d.recovery_distance, 'Path length [m] tracked with the '
+                  'short lookahead after a safety stop', low=0.0, high=100.0),
             Param('control_rate', 10.0, 'cmd_vel messages per second [Hz] (node clock)',
                   low=0.5, high=200.0),
             Param('odom_timeout', 0.5, 'Stop when no odometry came for this long [s]',
@@ -99,26 +98,20 @@ class ControllerNode(ManagedNode):
 
     def configure(self):
         """Load the controller, make the pose source, topics and the (stopped) timers."""
-        self.model: Optional[TD3] = None
-        self.obs_config = ObservationConfig()
-        self.active = 'pure_pursuit'
+        self.local = LocalController(self._settings())
         self._load_controller()
         self._vel = (0.0, 0.0)
         self._odom_time = None  # node-clock seconds of the last good odometry
         self._odom_wall = None  # time.monotonic() of the last good odometry
         self._scan = None
         self._scan_time = None
-        self._binner_key = None
-        self._binner = None
+        self._layout_key = None
+        self._layout: Optional[ScanLayout] = None
         self._route_seen = False
         self._no_goal = False      # the latest plan was empty: routes wait for a new one
         self._held_route = None    # the route that came while _no_goal held
-        self._tracker: Optional[PathTracker] = None
-        self._pursuit = self._make_pursuit()
         self._stopped = True  # the last published command was zero (or none yet)
         self.localization = MapPose(self, self.params, self.drops.drop)
-        self._arrived = False
-        self._careful_until = 0.0  # path arc length [m] up to which recovery tracking holds
         self.cmd_pub = self.create_lifecycle_publisher(Twist, 'cmd_vel', RELIABLE)
         self.create_subscription(Path, 'route', self.route_callback, LATCHED)
         self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
@@ -129,6 +122,16 @@ class ControllerNode(ManagedNode):
         self._watchdog = self.create_timer(WATCHDOG_PERIOD, self.watchdog_callback,
                                            clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._watchdog.cancel()
+
+    @property
+    def active(self) -> str:
+        """The controller in use: ``'td3'`` or ``'pure_pursuit'``."""
+        return self.local.kind
+
+    @property
+    def model(self) -> Optional[TD3]:
+        """The TD3 model in use; None with pure pursuit."""
+        return self.local.model
 
     def activate(self):
         """Start the control and watchdog timers."""
@@ -151,18 +154,12 @@ class ControllerNode(ManagedNode):
             timer.cancel()
         return timer
 
-    def _make_pursuit(self) -> PurePursuit:
-        p = self.params
-        pp = PurePursuit(p['lookahead'], p['max_linear_speed'], p['max_angular_speed'],
-                         p['goal_tolerance'], rotate_angle=p['rotate_to_heading_angle'],
-                         max_angular_accel=p['max_angular_accel'])
-        if self._tracker is not None:
-            pp.tracker = self._tracker
-        return pp
+    def _settings(self) -> ControlSettings:
+        return ControlSettings.from_dict(self.params.values)
 
     def _load_controller(self):
         """Load the TD3 model when asked for; fall back to pure pursuit with a warning."""
-        self.model, self.active = None, 'pure_pursuit'
+        self.local.set_policy(None)
         if self.params['controller_type'] != 'td3':
             self.get_logger().info('controller: pure pursuit')
             return
@@ -198,16 +195,14 @@ class ControllerNode(ManagedNode):
                 f'actions, a local controller needs {expected} and 2; falling back to pure '
                 'pursuit')
             return
-        self.model, self.obs_config, self.active = model, config, 'td3'
+        self.local.set_policy(model, config)
         self.get_logger().info(f'controller: TD3 model {path} '
                                f"({model.metadata.get('steps', '?')} training steps)")
 
     def _on_params_changed(self, names: set):
         if names & {'controller_type', 'model_path'}:
             self._load_controller()
-        if names & {'lookahead', 'max_linear_speed', 'max_angular_speed', 'max_angular_accel',
-                    'goal_tolerance', 'rotate_to_heading_angle'}:
-            self._pursuit = self._make_pursuit()
+        self.local.configure(self._settings())
         if 'control_rate' in names:
             self.destroy_timer(self._timer)
             self._timer = self._make_timer()
@@ -223,19 +218,13 @@ class ControllerNode(ManagedNode):
             self.drops.drop(source, reason)
             return
         points = msg_to_points(msg)
-        self._arrived = False
-        if len(points) == 0:
-            self._tracker = None
-            self._pursuit.set_path(points)
+        self.local.set_path(points)
+        if self.local.tracker is None:
             self.get_logger().info(f'empty {source}: stopping')
             self._stop()
             return
-        self._tracker = PathTracker(points)
-        self._careful_until = 0.0
-        self._pursuit.set_path(points)
-        self._pursuit.tracker = self._tracker
         self.get_logger().info(f'following a {source} of {len(points)} poses, '
-                               f'{self._tracker.length:.2f} m')
+                               f'{self.local.tracker.length:.2f} m')
 
     def route_callback(self, msg: Path):
         self._route_seen = True
@@ -301,98 +290,19 @@ class ControllerNode(ManagedNode):
         self._stopped = False
 
     def _scan_arrays(self):
-        """``(ranges, angles)`` of the current scan (angles robot frame, cached per layout)."""
+        """``(ranges [m], layout)`` of the current scan (the layout cached while it holds)."""
         scan = self._scan
         ranges = np.asarray(scan.ranges, dtype=np.float64)
-        key = (len(ranges), scan.angle_min, scan.angle_increment, scan.range_min,
-               self.obs_config)  # a model reloaded with other sectors rebins
-        if key != self._binner_key:
-            angles = scan.angle_min + scan.angle_increment * np.arange(len(ranges))
-            self._angles = angles
-            self._off_heading = np.abs(np.angle(np.exp(1j * angles)))  # [rad], 0..pi
-            self._binner = self.obs_config.binner(angles, scan.range_min)
-            self._binner_key = key
-        return ranges, self._angles
-
-    def _readings(self):
-        """Valid readings of the current scan: ``(ranges [m], angle off the heading [rad])``.
-
-        The angle is unsigned, 0 (straight ahead) to pi (straight behind); readings that
-        are not finite or are below range_min are left out.
-        """
-        ranges, _ = self._scan_arrays()
-        valid = np.isfinite(ranges) & (ranges >= self._scan.range_min)
-        return ranges[valid], self._off_heading[valid]
+        key = (len(ranges), scan.angle_min, scan.angle_increment, scan.range_min)
+        if key != self._layout_key:
+            self._layout = ScanLayout.regular(*key)
+            self._layout_key = key
+        return ranges, self._layout
 
     def observation(self, target_xy) -> np.ndarray:
         """The TD3 observation of the current scan and velocities, ``target_xy`` [m] in base."""
-        ranges, angles = self._scan_arrays()
-        return build_observation(ranges, angles, target_xy, self._vel[0], self._vel[1],
-                                 self.obs_config, binner=self._binner)
-
-    def _td3_command(self, target_xy):
-        action, _ = self.model.predict(self.observation(target_xy), deterministic=True)
-        c = self.obs_config
-        return action_to_command(action, c.max_linear, c.max_angular)
-
-    def _obstacle_within(self, backward: bool = False) -> bool:
-        """Motion forward (or ``backward``) would soon touch something the scan sees.
-
-        True for a reading closer than safety_distance within the travel cone of that
-        direction, or one within ``footprint_radius`` + BODY_MARGIN anywhere in that half
-        of the robot: a wall grazing the side of the body, which the cone misses, stops a
-        forward step (and, in the simulator as on a real robot, the turn with it).
-        """
-        d = self.params['safety_distance']
-        if d <= 0.0 or self._scan is None:
-            return False
-        ranges, off = self._readings()
-        rel = math.pi - off if backward else off  # angle off the direction of travel
-        body = self.params['footprint_radius'] + BODY_MARGIN
-        return bool(np.any(((rel <= TRAVEL_CONE) & (ranges < d))
-                           | ((rel < 0.5 * math.pi) & (ranges < body))))
-
-    def _regulated_lookahead(self) -> float:
-        """Pure pursuit's lookahead [m], shortened near obstacles ahead.
-
-        Pure pursuit cuts a corner by a fraction of its lookahead; where the nearest
-        reading in the front half is close (a door jamb), a lookahead of
-        LOOKAHEAD_PER_CLEARANCE times that distance (at least ``recovery_lookahead``)
-        keeps the robot on the path, which the planner laid with the robot's margin.
-        """
-        p = self.params
-        if self._scan is None:
-            return p['lookahead']
-        ranges, off = self._readings()
-        front = off < 0.5 * math.pi
-        if not front.any():
-            return p['lookahead']
-        near = float(ranges[front].min())
-        return min(p['lookahead'], max(p['recovery_lookahead'], LOOKAHEAD_PER_CLEARANCE * near))
-
-    def _recovery_command(self, pose):
-        """Back off (if the rear is clear) while turning toward the path close ahead.
-
-        Boxed in ahead and behind (a corner grazing the body's side reads in both halves),
-        it turns in place instead, carrying the nearest reading toward the rear: a round
-        body can always turn, and turning toward the path may not move it at all.
-        """
-        p = self.params
-        self._careful_until = self._tracker.progress + p['recovery_distance']
-        if self._obstacle_within(backward=True):
-            return 0.0, -math.copysign(RECOVERY_SPIN, self._nearest_reading_angle())
-        target = to_robot_frame(self._tracker.lookahead_point(pose[:2],
-                                                              p['recovery_lookahead']), pose)
-        bearing = math.atan2(target[1], target[0])
-        return -RECOVERY_SPEED * p['max_linear_speed'], RECOVERY_TURN_GAIN * bearing
-
-    def _nearest_reading_angle(self) -> float:
-        """Signed angle [rad] (robot frame, left positive) of the closest valid reading."""
-        ranges, angles = self._scan_arrays()
-        valid = np.isfinite(ranges) & (ranges >= self._scan.range_min)
-        if not valid.any():
-            return 0.0
-        return float(np.angle(np.exp(1j * angles[valid][np.argmin(ranges[valid])])))
+        ranges, layout = self._scan_arrays()
+        return self.local.observation(ranges, layout, target_xy, self._vel)
 
     def watchdog_callback(self):
         """Stop on silent odometry measured on the wall clock (sim time may have stopped)."""
@@ -421,7 +331,7 @@ class ControllerNode(ManagedNode):
 
     def _control_step(self):
         now = self._now()
-        if self._tracker is None or self._arrived:
+        if self.local.tracker is None or self.local.arrived:
             return self._stop()
         if self._odom_time is None or now - self._odom_time > self.params['odom_timeout']:
             if not self._stopped:
@@ -432,30 +342,19 @@ class ControllerNode(ManagedNode):
             if not self._stopped:
                 self.get_logger().warning('no map-frame pose yet: stopping')
             return self._stop()
-        pose = pose[:3]
-        goal = self._tracker.goal
-        if math.hypot(goal[0] - pose[0], goal[1] - pose[1]) <= self.params['goal_tolerance']:
-            self._arrived = True
-            self.get_logger().info('goal reached')
-            return self._stop()
-        p = self.params
-        if self._scan is None or now - self._scan_time > p['scan_timeout']:
+        if self._scan is None or now - self._scan_time > self.params['scan_timeout']:
             # Without a scan neither the safety stop nor TD3 can see: a dead lidar stops.
             if not self._stopped:
                 self.get_logger().warning('no recent scan: stopping')
             return self._stop()
-        careful = self._tracker.progress < self._careful_until
-        if self.active == 'td3' and not careful:
-            target = self._tracker.lookahead_point(pose[:2], p['lookahead'])
-            v, omega = self._td3_command(to_robot_frame(target, pose))
-        else:
-            self._pursuit.lookahead = (p['recovery_lookahead'] if careful
-                                       else self._regulated_lookahead())
-            v, omega = self._pursuit.command(pose)
-        if v > 0.0 and self._obstacle_within():
+        ranges, layout = self._scan_arrays()
+        v, omega, mode = self.local.step(pose[:3], self._vel, ranges, layout)
+        if mode == 'arrived':
+            self.get_logger().info('goal reached')
+            return self._stop()
+        if mode == 'safety':
             self.get_logger().warning('obstacle within safety_distance ahead: no forward '
                                       'motion, backing off', throttle_duration_sec=2.0)
-            v, omega = self._recovery_command(pose)
         self._publish(v, omega)
 
 

@@ -39,8 +39,8 @@ from visualization_msgs.msg import MarkerArray
 from mdp_planner import package_paths
 from mdp_planner.core.occupancy import (MAX_CELLS, MAX_IMAGE_BYTES, MapFile, MapLimits,
                                         MapLoadError, OccupancyGrid)
-from mdp_planner.core.roadmap import (CONNECTIONS, DEFAULT_SAMPLER, NARROW_FRACTION,
-                                      PASSAGE_WIDTH, SAMPLERS, build_prm)
+from mdp_planner.core.roadmap import (AUTO_PER_SQRT_M2, AUTO_RANGE, CONNECTIONS, SAMPLERS,
+                                      RoadmapSettings, build_roadmap)
 from mdp_planner.nodes.conversions import grid_to_msg, msg_to_grid, roadmap_to_markers
 from mdp_planner.nodes.lifecycle import ManagedNode
 from mdp_planner.nodes.parameters import Param, ParameterSet
@@ -52,9 +52,6 @@ FILE_PARAMS = ('yaml_filename', 'keepout_filename')  # a change decodes the file
 NO_REBUILD = {'max_map_cells', 'load_map_timeout', 'min_rebuild_period'}
 MAP_SOURCES = ('file', 'topic')
 OWN_TOPICS = ('keepout_mask', 'roadmap')  # map_topic must not be one map_node publishes
-AUTO_PER_SQRT_M2 = 200.0     # milestones per sqrt(m^2) of free space (n_samples_by_area)
-AUTO_RANGE = (300, 20000)
-N_SAMPLES = 2000             # fixed milestone count when n_samples_by_area is false
 LOAD_MAP_TIMEOUT = 30.0      # [s] a 100 M-cell map (the loader's limit) decodes in ~10 s
 # A SLAM map changes every 1-5 s; a roadmap build per change would keep a core busy.
 MIN_REBUILD_PERIOD = 5.0     # [s]
@@ -83,18 +80,6 @@ def load_result(exc: Exception) -> int:
     if text.startswith('keepout mask: ') or text.startswith(IMAGE_ERRORS):
         return INVALID_DATA
     return INVALID_METADATA if text.startswith('map ') else UNDEFINED_FAILURE
-
-
-def auto_samples(grid: OccupancyGrid, robot_radius: float, allow_unknown: bool) -> int:
-    """Milestone count that grows with the square root of the free area [m^2].
-
-    Large maps are mostly open space where few milestones do; small maps need a dense
-    roadmap so the decision layer has detours (tb3_sandbox: ~14 m^2 -> 740, warehouse:
-    ~1200 m^2 -> 6900).
-    """
-    free = grid.inflate(robot_radius, allow_unknown).free_mask(allow_unknown).sum()
-    area = float(free) * grid.resolution ** 2
-    return int(np.clip(AUTO_PER_SQRT_M2 * np.sqrt(area), *AUTO_RANGE))
 
 
 def same_grid(a: OccupancyGrid, b: OccupancyGrid) -> bool:
@@ -208,6 +193,7 @@ class MapNode(ManagedNode):
         self._worker.shutdown(wait=False, cancel_futures=True)
 
     def _parameter_specs(self):
+        d = RoadmapSettings()
         return [
             Param('max_map_cells', MAX_CELLS, 'Most cells a map or keepout image (or a map '
                   'message) may have; a larger one is rejected before it is decoded '
@@ -234,30 +220,31 @@ class MapNode(ManagedNode):
                   check=lambda v: self._check_map('keepout_filename', v) if v.strip() else None),
             Param('frame_id', 'map', 'Frame of the published map and roadmap (a map from '
                   'map_topic must be in it)', check=check_frame),
-            Param('robot_radius', 0.2, 'Robot radius [m] the roadmap inflates obstacles by',
-                  low=0.0, high=5.0),
-            Param('allow_unknown', False, 'Let the roadmap cross unknown cells'),
-            Param('n_samples_by_area', True, 'Milestone count follows the free area, '
-                  f'{AUTO_PER_SQRT_M2:.0f} x sqrt(free m^2) within {AUTO_RANGE}; '
+            Param('robot_radius', d.robot_radius, 'Robot radius [m] the roadmap inflates '
+                  'obstacles by', low=0.0, high=5.0),
+            Param('allow_unknown', d.allow_unknown, 'Let the roadmap cross unknown cells'),
+            Param('n_samples_by_area', d.n_samples_by_area, 'Milestone count follows the '
+                  f'free area, {AUTO_PER_SQRT_M2:.0f} x sqrt(free m^2) within {AUTO_RANGE}; '
                   'false = exactly n_samples'),
-            Param('n_samples', N_SAMPLES, 'Roadmap milestones to sample when '
+            Param('n_samples', d.n_samples, 'Roadmap milestones to sample when '
                   'n_samples_by_area is false', low=1, high=1_000_000),
-            Param('k_neighbors', 10, 'Neighbours each milestone tries to connect to (knn)',
-                  low=1, high=100),
-            Param('connection', 'knn', 'Connection rule: k nearest, or PRM* '
+            Param('k_neighbors', d.k_neighbors, 'Neighbours each milestone tries to connect '
+                  'to (knn)', low=1, high=100),
+            Param('connection', d.connection, 'Connection rule: k nearest, or PRM* '
                   '(k = e(1 + 1/d) log n, Karaman & Frazzoli 2011)',
                   choices=CONNECTIONS),
-            Param('sampler', DEFAULT_SAMPLER, 'Milestone sampler; passage, bridge and gaussian '
+            Param('sampler', d.sampler, 'Milestone sampler; passage, bridge and gaussian '
                   'add milestones in doors and narrow corridors', choices=SAMPLERS),
-            Param('narrow_fraction', NARROW_FRACTION, 'Share of milestones the narrow-passage '
+            Param('narrow_fraction', d.narrow_fraction, 'Share of milestones the narrow-passage '
                   'sampler places', low=0.0, high=1.0),
-            Param('passage_width', PASSAGE_WIDTH, 'Free width [m] (after inflation) at or '
+            Param('passage_width', d.passage_width, 'Free width [m] (after inflation) at or '
                   'below which space counts as a narrow passage', low=0.05, high=10.0),
-            Param('use_cache', True, 'Reuse a roadmap built before for the same map and '
+            Param('use_cache', d.use_cache, 'Reuse a roadmap built before for the same map and '
                   'parameters ($XDG_CACHE_HOME or ~/.cache, then mdp_planner/roadmaps; the '
                   '64 most recent are kept: set false for a SLAM map)'),
-            Param('max_edge_length', 5.0, 'Longest roadmap edge [m]', low=0.01, high=1000.0),
-            Param('seed', 0, 'Random seed of the roadmap (same seed, same roadmap)',
+            Param('max_edge_length', d.max_edge_length, 'Longest roadmap edge [m]',
+                  low=0.01, high=1000.0),
+            Param('seed', d.seed, 'Random seed of the roadmap (same seed, same roadmap)',
                   low=0, high=2**31 - 1),
         ]
 
@@ -324,7 +311,7 @@ class MapNode(ManagedNode):
 
     def _warn_ignored_n_samples(self, explicit=False):
         """Say so when n_samples was set (``explicit``, or not the default) but has no effect."""
-        changed = explicit or self.params['n_samples'] != N_SAMPLES
+        changed = explicit or self.params['n_samples'] != RoadmapSettings.n_samples
         if self.params['n_samples_by_area'] and changed:
             self.get_logger().warning(
                 f'n_samples={self.params["n_samples"]} has no effect while '
@@ -581,17 +568,7 @@ class MapNode(ManagedNode):
             return  # queued behind a build and superseded meanwhile: skip the work
         try:
             t0 = time.perf_counter()
-            n = values['n_samples']
-            if values['n_samples_by_area']:
-                n = auto_samples(grid, values['robot_radius'], values['allow_unknown'])
-            roadmap = build_prm(
-                grid, n_samples=n, k=values['k_neighbors'],
-                robot_radius=values['robot_radius'], seed=values['seed'],
-                connection=values['connection'], sampler=values['sampler'],
-                max_edge_length=values['max_edge_length'],
-                allow_unknown=values['allow_unknown'],
-                narrow_fraction=values['narrow_fraction'],
-                passage_width=values['passage_width'], cache=values['use_cache'])
+            roadmap = build_roadmap(grid, RoadmapSettings.from_dict(values))
             elapsed = time.perf_counter() - t0
         except Exception as exc:  # a failed build must never kill the node
             self.get_logger().error(f'roadmap build failed: {exc}')
