@@ -35,8 +35,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import torch  # noqa: E402
-
 from mdp_planner import package_paths  # noqa: E402
 from mdp_planner.core.global_planner import GlobalPlanner, PlanSettings  # noqa: E402
 from mdp_planner.core.maps import rooms_and_doors  # noqa: E402
@@ -44,6 +42,7 @@ from mdp_planner.core.local_control import (ControlSettings, LocalController,  #
                                             ScanLayout)
 from mdp_planner.core.observation import ObservationConfig  # noqa: E402
 from mdp_planner.core.occupancy import OccupancyGrid  # noqa: E402
+from mdp_planner.core.policy import load_policy  # noqa: E402
 from mdp_planner.core.polyline import path_length  # noqa: E402
 from mdp_planner.core.roadmap import RoadmapSettings, build_roadmap  # noqa: E402
 from mdp_planner.sim.world import LidarConfig, RobotConfig, World  # noqa: E402
@@ -204,7 +203,8 @@ def main():
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--maps', default=','.join(MAP_NAMES))
     ap.add_argument('--controllers', default='pure_pursuit,td3')
-    ap.add_argument('--model', default=str(package_paths.shipped_model()))
+    ap.add_argument('--model', default=str(package_paths.shipped_actor()),
+                    help="controller_node's model_path (default: the shipped actor)")
     ap.add_argument('--engine', default='planar')
     ap.add_argument('--scan-delay', type=int, default=0)
     ap.add_argument('--cmd-delay', type=int, default=0)
@@ -215,9 +215,7 @@ def main():
     ap.add_argument('--traces', default=None, help='JSON with the traces too')
     ap.add_argument('--verbose', action='store_true')
     args = ap.parse_args()
-    torch.set_num_threads(1)
-    from mdp_planner.core.td3 import TD3
-    model = TD3.load(args.model)
+    model = load_policy(args.model)
     params = {}
     if args.lookahead is not None:
         params['lookahead'] = args.lookahead

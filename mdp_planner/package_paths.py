@@ -55,3 +55,8 @@ def shipped_parameters(node: str) -> dict:
 def shipped_model() -> Path:
     """The shipped TD3 local controller (package data), what ``train`` writes by default."""
     return Path(__file__).resolve().parent / 'models' / 'local_controller_td3.pt'
+
+
+def shipped_actor() -> Path:
+    """The shipped model's actor alone (numpy, no torch needed), what controller_node runs."""
+    return shipped_model().with_suffix('.npz')

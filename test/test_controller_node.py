@@ -521,11 +521,21 @@ def crafted_models(folder):
         state['metadata']['obs'] = obs
         paths[name] = folder / f'{name}.pt'
         torch.save(state, paths[name])
+    # The same for actor files (.npz): one the loader refuses, ones the node cannot run.
+    from mdp_planner.core.policy import ActorPolicy
+    actor = ActorPolicy.load(str(package_paths.shipped_actor()))
+    for name, obs in node_level.items():
+        actor.metadata = dict(actor.metadata, obs=obs)
+        paths[f'{name}_npz'] = folder / f'{name}.npz'
+        actor.save(str(paths[f'{name}_npz']))
+    actor.layers[0][0][0, 0] = math.nan
+    paths['actor_nan_npz'] = folder / 'actor_nan.npz'
+    actor.save(str(paths['actor_nan_npz']))
     return paths, set(changes)
 
 
 def test_crafted_model_files_fall_back_to_pure_pursuit(ros, executor, tmp_path, capfd):
-    """Each malformed but loadable .pt: ModelLoadError from the loader, pure pursuit here."""
+    """Each malformed but loadable .pt or .npz: ModelLoadError or a refusal, pure pursuit."""
     from rclpy.parameter import Parameter
 
     from mdp_planner.core.td3 import TD3, ModelLoadError
@@ -565,11 +575,17 @@ sys.meta_path.insert(0, HideTorch())
 '''
 
 
-def test_without_torch_it_falls_back_to_pure_pursuit(ros, executor, tmp_path):
-    """Issue 14.8: no torch installed, controller_type td3: a warning, then pure pursuit."""
+@pytest.mark.parametrize('model', ['shipped', 'torch_file'])
+def test_without_torch_the_shipped_actor_drives(ros, executor, tmp_path, model):
+    """No torch installed: the shipped actor (numpy) still drives; a .pt model falls back.
+
+    Issue 14.8 asked for the fallback; the shipped .npz actor needs no torch at all.
+    """
     import os
     import subprocess
     import sys
+
+    from mdp_planner import package_paths
     (tmp_path / 'sitecustomize.py').write_text(NO_TORCH)
     env = dict(os.environ)
     env['PYTHONPATH'] = os.pathsep.join(p for p in (str(tmp_path), env.get('PYTHONPATH'))
@@ -577,10 +593,13 @@ def test_without_torch_it_falls_back_to_pure_pursuit(ros, executor, tmp_path):
     check = subprocess.run([sys.executable, '-c', 'import torch'], env=env,
                            capture_output=True, text=True)
     assert check.returncode != 0 and 'ModuleNotFoundError' in check.stderr
+    args = ['-p', 'controller_type:=td3']
+    if model == 'torch_file':
+        args += ['-p', f'model_path:={package_paths.shipped_model()}']
     log = tmp_path / 'controller.log'
     with open(log, 'w') as out:
         proc = subprocess.Popen([sys.executable, '-m', 'mdp_planner.nodes.controller_node',
-                                 '--ros-args', '-p', 'controller_type:=td3'],
+                                 '--ros-args', *args],
                                 env=env, stdout=out, stderr=subprocess.STDOUT)
     try:
         probe = Probe(executor)
@@ -595,5 +614,9 @@ def test_without_torch_it_falls_back_to_pure_pursuit(ros, executor, tmp_path):
         proc.terminate()
         proc.wait(timeout=10.0)
     text = log.read_text()
-    assert 'torch' in text and 'falling back to pure pursuit' in text, text
+    if model == 'shipped':
+        assert 'controller: TD3 model' in text and 'local_controller_td3.npz' in text, text
+        assert 'falling back' not in text, text
+    else:
+        assert 'needs torch' in text and 'falling back to pure pursuit' in text, text
     assert all_finite_within(probe.cmds)

@@ -14,7 +14,6 @@ import collections
 import inspect
 import math
 import os
-import tempfile
 import time
 from typing import Callable, Optional, Sequence, Union
 
@@ -24,6 +23,7 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from mdp_planner.core.policy import ModelLoadError, write_atomically
 from mdp_planner.core.replay_buffer import ReplayBuffer
 from mdp_planner.core.td3_kernel import FusedUpdate, subnormals_flushed
 
@@ -31,10 +31,6 @@ FORMAT = 'mdp_planner.td3'
 FORMAT_VERSION = 1
 MAX_LAYER_WIDTH = 65536  # units in one hidden layer of a model file we agree to build
 MAX_NETWORK_PARAMETERS = 50_000_000  # of a network built from a model file (200 MB float32)
-
-
-class ModelLoadError(ValueError):
-    """A model file is missing, unreadable or not a TD3 model written by :meth:`TD3.save`."""
 
 
 class NormalActionNoise:
@@ -514,24 +510,7 @@ class TD3:
             })
         if replay_buffer:
             state['replay_buffer'] = self.replay_buffer.state_dict()
-        folder = os.path.dirname(os.path.abspath(path))
-        os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix='.' + os.path.basename(path) + '.', dir=folder)
-        try:
-            with os.fdopen(fd, 'wb') as f:
-                torch.save(state, f)
-                f.flush()
-                os.fsync(f.fileno())
-            # mkstemp creates the file private (0600); give it the permissions of a plain
-            # new file, so an installed model is readable.
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        write_atomically(path, lambda f: torch.save(state, f))
 
     @classmethod
     def load(cls, path: str, env: Optional[gym.Env] = None, device: str = 'cpu',

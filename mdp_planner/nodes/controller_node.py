@@ -28,6 +28,7 @@ from mdp_planner import package_paths
 from mdp_planner.core.local_control import (TRAVEL_CONE, ControlSettings, LocalController,
                                             ScanLayout)
 from mdp_planner.core.observation import ObservationConfig
+from mdp_planner.core.policy import ActorPolicy, ModelLoadError, load_policy
 from mdp_planner.nodes import localization
 from mdp_planner.nodes.conversions import msg_to_points
 from mdp_planner.nodes.lifecycle import ManagedNode
@@ -57,7 +58,8 @@ class ControllerNode(ManagedNode):
         self.params = ParameterSet(self, [
             Param('controller_type', 'td3', 'Learned TD3 actor or the classical pure pursuit',
                   choices=('td3', 'pure_pursuit')),
-            Param('model_path', '', 'TD3 model file; empty = the model shipped in the package'),
+            Param('model_path', '', 'TD3 model: an actor file (.npz) or a torch model file '
+                  '(.pt, needs torch); empty = the actor shipped in the package'),
             Param('lookahead', d.lookahead, 'Distance ahead on the path of the point steered '
                   'to [m]', low=0.05, high=5.0),
             Param('goal_tolerance', d.goal_tolerance, 'Stop within this distance of the goal '
@@ -129,8 +131,8 @@ class ControllerNode(ManagedNode):
         return self.local.kind
 
     @property
-    def model(self) -> Optional[TD3]:
-        """The TD3 model in use; None with pure pursuit."""
+    def model(self) -> Optional[ActorPolicy | TD3]:
+        """The TD3 model in use (an actor file or a torch model); None with pure pursuit."""
         return self.local.model
 
     def activate(self):
@@ -163,17 +165,13 @@ class ControllerNode(ManagedNode):
         if self.params['controller_type'] != 'td3':
             self.get_logger().info('controller: pure pursuit')
             return
-        # torch is imported here, not at the top: a pure-pursuit stack starts ~2 s sooner
-        # and ~200 MB lighter without it, and runs where torch is not installed.
+        path = self.params['model_path'].strip() or str(package_paths.shipped_actor())
         try:
-            from mdp_planner.core.td3 import TD3, ModelLoadError
+            model = load_policy(path)
         except ImportError as exc:
-            self.get_logger().warning(f'the TD3 controller needs torch ({exc}); falling back '
-                                      'to pure pursuit')
+            self.get_logger().warning(f'{path}: a torch model file needs torch ({exc}); '
+                                      'falling back to pure pursuit')
             return
-        path = self.params['model_path'].strip() or str(package_paths.shipped_model())
-        try:
-            model = TD3.load(path)
         except ModelLoadError as exc:
             self.get_logger().warning(f'{exc}; falling back to pure pursuit')
             return

@@ -37,6 +37,7 @@ from mdp_planner import package_paths
 from mdp_planner.core.graph import Graph
 from mdp_planner.core.observation import ObservationConfig, command_to_action, set_target
 from mdp_planner.core.occupancy import OccupancyGrid
+from mdp_planner.core.policy import SUFFIX, ActorPolicy
 from mdp_planner.core.pure_pursuit import PathTracker, PurePursuit, to_robot_frame
 from mdp_planner.core.search import dijkstra
 from mdp_planner.core.td3 import TD3
@@ -404,6 +405,8 @@ def train(args) -> dict:
     best = TD3.load(str(log_dir / 'best.pt'))
     out = Path(args.out)
     best.save(str(out), training_state=False, metadata=best.metadata)
+    # controller_node acts with the actor alone, read without torch.
+    ActorPolicy.from_td3(best).save(str(out.with_suffix(SUFFIX)))
     summary = {'best_step': logger.best_step, 'best_eval': logger.best_eval,
                'model': str(out), 'size_bytes': os.path.getsize(out),
                'wall_s': time.monotonic() - logger.t0}
