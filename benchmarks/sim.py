@@ -13,10 +13,11 @@ Three parts, in one run so that the ratios compare like with like on a busy mach
            rayTestBatch on the wall mesh) is the anchor; ``planar`` is our exact numpy
            engine (what the stack runs); ``bullet-boxes`` is pybullet with one static body
            per merged box, the representation the mesh replaced.
-``node``   sim_node itself on warehouse, ``real_time_factor`` 0 and no cap, clock at 50 Hz
-           (config/params.yaml), cmd_vel fed at 50 Hz wall: sim s per wall s over a few
-           wall seconds, per engine, with no subscribers and with a node in the same
-           process counting odom and scan (received per wall second); and pybullet with
+``node``   sim_node itself on warehouse, ``real_time_factor`` 0 and no cap, odom, scan,
+           clock and physics at config/params.yaml's rates, cmd_vel fed at 50 Hz wall:
+           sim s per wall s over a few wall seconds, per engine, with no subscribers and
+           with a node in the same process counting odom and scan (received per wall
+           second); and pybullet with
            that listener and 3 walkers pacing 1-3 m from the robot, in its lidar's view
            (targets: RTF >= 30 without walkers, >= 15 with 3).
 ``env``    LocalNavEnv (24 sectors, 360 beams, difficulty ``mixed``) steps per second with
@@ -49,6 +50,7 @@ RESULTS = ROOT / 'benchmarks' / 'results'
 MAPS = ROOT / 'config' / 'maps'
 sys.path.insert(0, str(ROOT))
 
+from mdp_planner import package_paths  # noqa: E402
 from mdp_planner.core.observation import command_to_action  # noqa: E402
 from mdp_planner.core.occupancy import OccupancyGrid  # noqa: E402
 from mdp_planner.sim.nav_env import LocalNavEnv  # noqa: E402
@@ -167,10 +169,13 @@ def run_node(engine, wall_seconds, listen=True, walkers=0):
     segments = walker_segments(grid, start, walkers, rng)
     rclpy.init()
     try:
-        node = SimNode(parameter_overrides=[
+        shipped = package_paths.shipped_parameters('sim_node')
+        rates = [Parameter(k, value=float(shipped[k]))
+                 for k in ('odom_rate', 'scan_rate', 'clock_rate', 'physics_rate')]
+        node = SimNode(parameter_overrides=rates + [
             Parameter('yaml_filename', value=str(MAPS / f'{NODE_MAP}.yaml')),
             Parameter('real_time_factor', value=0.0), Parameter('max_real_time_factor', value=0.0),
-            Parameter('clock_rate', value=50.0), Parameter('engine', value=engine),
+            Parameter('engine', value=engine),
             Parameter('start_pose', value=[float(v) for v in start]),
             Parameter('cmd_timeout', value=3600.0)]  # commands come at 50 Hz wall, not sim
             + ([Parameter('walkers', value=[float(v) for w in segments for v in w])]
@@ -207,6 +212,7 @@ def run_node(engine, wall_seconds, listen=True, walkers=0):
         wall = time.monotonic() - wall0
         sim = node.sim_time - sim0
         out = dict(engine=engine, map=NODE_MAP, listener=listen, walkers=walkers,
+                   rates={r.name: r.value for r in rates},
                    walkers_waiting=int(node.world.walkers_waiting.sum()),
                    wall_s=wall, sim_s=sim, rtf=sim / wall,
                    odom_received_per_s=counts['odom'] / wall,
@@ -302,8 +308,10 @@ def print_world_tables(res):
 
 def print_node_table(res):
     """sim_node's uncapped real-time factor."""
-    print(f"sim_node on {res['node'][0]['map']}, real_time_factor 0 (uncapped), odom 50 Hz, "
-          'scan 10 Hz, clock 50 Hz (sim)')
+    r0 = res['node'][0]
+    print(f"sim_node on {r0['map']}, real_time_factor 0 (uncapped), odom "
+          f"{r0['rates']['odom_rate']:.0f} Hz, scan {r0['rates']['scan_rate']:.0f} Hz, clock "
+          f"{r0['rates']['clock_rate']:.0f} Hz (sim; config/params.yaml)")
     print(f"{'engine':<10}{'subscribers':<26}{'walkers':>8}{'RTF':>6}{'odom/s':>8}"
           f"{'scans/s':>9}{'wall s':>8}")
     for r in res['node']:
