@@ -159,6 +159,8 @@ def config_label(config) -> str:
     """
     config = config or LEGACY_CONFIG
     names = [config.get(axis, choices[0]) for axis, (_, _, choices) in AXES.items()]
+    if config.get('model'):
+        names[0] += f" ({Path(config['model']).name})"
     return ' / '.join(names + [f"{config.get('walkers', 0)} walkers"])
 
 
@@ -167,6 +169,8 @@ def stack_options(config, walkers) -> list:
     out = []
     for axis, (node, param, _) in AXES.items():
         out += ['-p', f'{node}:{param}:={config[axis]}']
+    if config.get('model'):
+        out += ['-p', f"controller_node:model_path:={config['model']}"]
     for walker in walkers:
         out += ['--walker', *map(str, walker)]
     return out
@@ -270,6 +274,9 @@ def main():
     p.add_argument('--walkers', action='append', default=[], metavar='N[,N]',
                    help=f'walkers per drive, 0..{MAX_WALKERS}, crossing the start-goal line '
                    '(repeatable; default 0)')
+    p.add_argument('--model', action='append', default=[], metavar='PATH[,PATH]',
+                   help='controller_node model_path of the td3 configurations, each a '
+                   'configuration (repeatable; default the shipped actor)')
     p.add_argument('--maps', action='append', default=[], metavar='NAME[,NAME]',
                    help=f'only these maps: {", ".join(MAP_NAMES)} (default all)')
     p.add_argument('--footprint-only', action='store_true',
@@ -294,14 +301,18 @@ def main():
             for axis, (_, _, choices) in AXES.items()}
     walker_counts = [int(n) for n in choice_list(
         args.walkers or ['0'], [str(n) for n in range(MAX_WALKERS + 1)], 'walkers')]
-    configs = [dict(zip(axes, combo), walkers=n)
-               for combo in itertools.product(*axes.values()) for n in walker_counts]
+    models = [m for arg in args.model for m in arg.split(',')] or ['']
+    configs = [dict(zip(axes, combo), model=model, walkers=n)
+               for combo in itertools.product(*axes.values())
+               for model in (models if combo[0] == 'td3' else [''])
+               for n in walker_counts]
     map_names = choice_list(args.maps or list(MAP_NAMES), MAP_NAMES, 'maps')
     bench_environment()
     work = tempfile.mkdtemp(prefix='stack_bench_')
     maps = bench_maps(map_names, work, args.seed)
     results = {'drives': {}, 'config': {'pairs_per_map': pairs, 'seed': args.seed,
-                                        **axes, 'walkers': walker_counts, 'maps': map_names}}
+                                        **axes, 'model': models, 'walkers': walker_counts,
+                                        'maps': map_names}}
     bar = tqdm(total=pairs * len(maps) * len(configs), desc='drives', file=sys.stderr)
     for name, path in maps.items() if pairs else ():
         grid = OccupancyGrid.from_yaml(str(path))

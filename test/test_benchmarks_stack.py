@@ -24,6 +24,10 @@ def test_configuration_options():
     assert options == ['-p', 'controller_node:controller_type:=td3',
                        '-p', 'sim_node:engine:=bullet', '-p', 'decision_node:solver:=q_learning',
                        '--walker', '1', '2', '3', '4', '0.5']
+    trained = dict(config, model='/tmp/runs/a/model.npz')
+    assert stack.config_label(trained) == 'td3 (model.npz) / bullet / q_learning / 1 walkers'
+    assert stack.stack_options(trained, [])[-2:] == [
+        '-p', 'controller_node:model_path:=/tmp/runs/a/model.npz']
 
 
 def test_cpu_shares_over_a_window():
