@@ -302,7 +302,8 @@ def run_nav(args) -> dict:
     from mdp_planner.tools.train import (DEFAULT_MODEL, EVAL_GOAL_RADIUS, PurePursuitPolicy,
                                          evaluate_navigation, make_env)
     n = args.episodes or (20 if args.quick else 200)
-    model = TD3.load(str(args.model or DEFAULT_MODEL))
+    from mdp_planner.core.policy import load_policy
+    model = load_policy(str(args.model or DEFAULT_MODEL))  # a .pt or an actor .npz
     lookahead = model.metadata.get('obs', {}).get('lookahead', 0.6)
     seeds = range(NAV_SEED, NAV_SEED + n)
     out = {'episodes': n, 'seeds': [NAV_SEED, NAV_SEED + n - 1], 'engine': args.engine,
