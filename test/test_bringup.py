@@ -323,27 +323,3 @@ def test_monitor_places_no_blocker_before_sim_node_listens(executor):
         for node in nodes:
             executor.remove_node(node)
             node.destroy_node()
-
-
-def test_the_goal_does_not_wait_for_the_map_to_reach_the_monitor(ros, monkeypatch):
-    """The probe's answer says the planner has the map; the monitor's own copy came late.
-
-    With a process per node the bringup process matched map_node's latched map 1-3 s after
-    planner_node had it, and the goal waited for it (startup to first plan 5.4 s median on
-    warehouse; 4.8 s without the wait).
-    """
-    from mdp_planner.bringup.monitor import StackMonitor
-    monitor = StackMonitor(RunRecord(map='', start=[0, 0, 0], goal=[1, 0, 0]),
-                           namespace='/map_wait_probe')
-    try:
-        monkeypatch.setattr(monitor, 'missing_goal_listeners', lambda: set())
-        monkeypatch.setattr(monitor, 'planner_ready', lambda: True)
-        monkeypatch.setattr(monitor, 'controller_ready', lambda: True)
-        monitor.timer_callback()
-        assert not monitor.goal_sent, 'no pose yet: the probe could not start from it'
-        monitor.pose = (0.0, 0.0, 0.0)
-        monitor.timer_callback()
-        assert monitor.goal_sent and monitor.record.roadmap is None
-        assert monitor.count_subscribers('/map_wait_probe/map') == 0
-    finally:
-        monitor.destroy_node()

@@ -1,8 +1,8 @@
 """The stack's monitor: sends the goal, drops blockers, and records a run of the whole stack.
 
-It is the tester/user side of the stack: it waits until the robot's map-frame pose is
-there, the planner has the map (it answers a ``compute_path_to_pose`` for the goal, what
-nav2_simple_commander's waitUntilNav2Active is for) and the controller is up, publishes
+It is the tester/user side of the stack: it waits until the map, the roadmap and the
+robot's map-frame pose are there and the planner has the map (it answers a ``get_plan``
+for the goal, what nav2_simple_commander's waitUntilNav2Active is for), publishes
 ``goal_pose``, optionally places blockers on the first plan (``blockers``,
 geometry_msgs/PoseArray, read by sim_node), and records every plan, route and pose (sim
 time), and the walkers' poses (``walker_poses``), into a
@@ -21,6 +21,7 @@ import threading
 import time
 
 from geometry_msgs.msg import Pose, PoseArray, PoseStamped
+from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from nav_msgs.msg import Odometry, Path
 from nav_msgs.srv import GetPlan
 from rcl_interfaces.msg import Log
@@ -98,6 +99,7 @@ class StackMonitor(Node):
         # The recorder must also have odom before the robot moves: with a process per node
         # it found the sim's topics seconds after the planner's, and bags lost the start.
         self.recorder = recorder
+        self.have_map = False
         self.pose = None
         self.goal_sent = False
         self._probe = None          # the get_plan Future of the readiness probe
@@ -113,6 +115,7 @@ class StackMonitor(Node):
         self.plan_client = self.create_client(GetPlan, 'get_plan')
         self.path_client = None if ComputePathToPose is None else ActionClient(
             self, ComputePathToPose, 'compute_path_to_pose')
+        self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
         self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED,
                                  raw=True)
         self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
@@ -127,6 +130,9 @@ class StackMonitor(Node):
         return self.get_clock().now().nanoseconds * 1e-9
 
     # ------------------------------------------------------------------ inputs
+    def map_callback(self, msg):
+        self.have_map = True
+
     def roadmap_callback(self, data):
         try:
             nodes, edges = markers_to_graph(roadmap_from_cdr(data))
@@ -234,11 +240,8 @@ class StackMonitor(Node):
 
     def timer_callback(self):
         if not self.goal_sent:
-            # The map is not waited for: the probe's answer says the planner has it. With a
-            # process per node this process matched map_node's latched map and roadmap
-            # 1-3 s after planner_node did (DDS discovery, and 1.7 MB for warehouse's map),
-            # and the goal waited for them. The roadmap still comes, for the record.
-            ready = self.pose is not None and not self.missing_goal_listeners()
+            ready = (self.have_map and self.pose is not None and self.record.roadmap is not None
+                     and not self.missing_goal_listeners())
             if ready and self.planner_ready() and self.controller_ready():
                 self.send_goal()
             return
