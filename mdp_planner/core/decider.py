@@ -16,6 +16,7 @@ from typing import NamedTuple, Optional, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
+from mdp_planner.core import robot
 from mdp_planner.core.beliefs import (EdgeBeliefs, MappedObstacles, blocked_edges, check_scan,
                                       scan_points)
 from mdp_planner.core.mdp import logistic_prior
@@ -69,7 +70,7 @@ class DeciderSettings:
     gamma: float = 1.0                    # route MDP discount
     tolerance: float = 1e-6               # [s] value iteration accuracy
     max_iterations: int = 100_000         # value / policy iteration sweep limit
-    nominal_speed: float = 0.22           # [m/s] edge length -> time
+    nominal_speed: float = robot.MAX_LINEAR_SPEED  # [m/s] edge length -> time
     blocked_cost: float = 10.0            # [s] lost per blocked try (MDP failure cost)
     resolve_belief_change: float = 0.02   # re-solve when a belief moved this much
     q_learning_steps: int = 50_000        # env steps per Q-learning re-solve (all robots)

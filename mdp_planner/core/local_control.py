@@ -14,6 +14,7 @@ from typing import Optional
 
 import numpy as np
 
+from mdp_planner.core import robot
 from mdp_planner.core.observation import ObservationConfig, action_to_command, build_observation
 from mdp_planner.core.pure_pursuit import PathTracker, PurePursuit, to_robot_frame
 
@@ -31,11 +32,11 @@ class ControlSettings:
 
     lookahead: float = 0.6                  # [m] point ahead on the path steered to
     goal_tolerance: float = 0.15            # [m] arrived this close to the path's end
-    max_linear_speed: float = 0.22          # [m/s]
-    max_angular_speed: float = 2.84         # [rad/s]
-    max_angular_accel: float = 3.2          # [rad/s^2] turns on the spot slow down in time
+    max_linear_speed: float = robot.MAX_LINEAR_SPEED      # [m/s]
+    max_angular_speed: float = robot.MAX_ANGULAR_SPEED    # [rad/s]
+    max_angular_accel: float = robot.MAX_ANGULAR_ACCEL    # [rad/s^2] spot turns slow in time
     safety_distance: float = 0.2            # [m] a reading this close ahead: no forward motion
-    footprint_radius: float = 0.105         # [m] the robot body (TurtleBot3 Burger)
+    footprint_radius: float = robot.BODY_RADIUS           # [m] the robot body
     rotate_to_heading_angle: float = 0.4    # [rad] pure pursuit turns on the spot above this
     recovery_lookahead: float = 0.25        # [m] pure pursuit's lookahead after a safety stop
     recovery_distance: float = 1.0          # [m] path length tracked that way

@@ -17,6 +17,7 @@ from typing import Optional
 
 import numpy as np
 
+from mdp_planner.core import robot
 from mdp_planner.core.polyline import as_points
 from mdp_planner.core.pure_pursuit import PathTracker
 
@@ -68,7 +69,7 @@ class NavigatorSettings:
     plan_match_distance: float = 0.5   # [m] a plan ending further from the goal is not for it
     reason_wait: float = 1.0           # [s] the planner's logged reason may lag its empty plan
     stop_timeout: float = 5.0          # [s] longest wait for a cancel's stop to take hold
-    nominal_speed: float = 0.22        # [m/s] ETA speed while the robot is not moving
+    nominal_speed: float = robot.MAX_LINEAR_SPEED  # [m/s] ETA speed while the robot stands
     speed_window: float = 5.0          # [s] the ETA averages the recent speed over this
     abort_on_collision: bool = True    # a new contact (sim_node's collisions) aborts: blocked
 

@@ -15,6 +15,8 @@ from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
+from mdp_planner.core import robot
+
 EXTRA = 5  # observation entries after the sectors
 INVALID_BELOW = 1e-3  # [m] a reading this far under range_min is a driver's "no echo"
 
@@ -27,8 +29,8 @@ class ObservationConfig:
     max_target_distance: float = 1.0  # [m] target distance that reads 1
     lookahead: float = 0.6  # [m] the target: this far ahead on the route
     range_max: float = 3.5  # [m] lidar range that reads 1
-    max_linear: float = 0.22  # [m/s] linear velocity that reads 1; action scale
-    max_angular: float = 2.84  # [rad/s] angular velocity that reads 1; action scale
+    max_linear: float = robot.MAX_LINEAR_SPEED  # [m/s] linear velocity that reads 1; action scale
+    max_angular: float = robot.MAX_ANGULAR_SPEED  # [rad/s] angular velocity reading 1; scale
     control_dt: float = 0.1  # [s] one action per this much time
 
     def __post_init__(self):

@@ -13,6 +13,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from mdp_planner.core import robot
 from mdp_planner.core.polyline import arc_lengths, segment_lengths
 
 SEARCH_WINDOW = 2.0  # [m] of arc length ahead of the last progress searched for the robot
@@ -95,7 +96,8 @@ class PathTracker:
         return self.length - self.progress
 
 
-def pure_pursuit_command(target_xy, max_linear: float = 0.22, max_angular: float = 2.84,
+def pure_pursuit_command(target_xy, max_linear: float = robot.MAX_LINEAR_SPEED,
+                         max_angular: float = robot.MAX_ANGULAR_SPEED,
                          rotate_angle: float = 1.0, slow_distance: float = 0.0,
                          to_goal: Optional[float] = None,
                          max_angular_accel: float = math.inf) -> Tuple[float, float]:
@@ -141,8 +143,8 @@ class PurePursuit:
     the path).
     """
 
-    def __init__(self, lookahead: float = 0.5, max_linear: float = 0.22,
-                 max_angular: float = 2.84, goal_tolerance: float = 0.1,
+    def __init__(self, lookahead: float = 0.5, max_linear: float = robot.MAX_LINEAR_SPEED,
+                 max_angular: float = robot.MAX_ANGULAR_SPEED, goal_tolerance: float = 0.1,
                  rotate_angle: float = 1.0, slow_distance: float = 0.3,
                  max_angular_accel: float = math.inf):
         self.lookahead = float(lookahead)

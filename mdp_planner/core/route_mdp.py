@@ -15,11 +15,12 @@ import gymnasium as gym
 import numpy as np
 from scipy import sparse
 
+from mdp_planner.core import robot
 from mdp_planner.core.graph import Graph
 from mdp_planner.core.mdp import MDP, Solution, policy_iteration, value_iteration
 from mdp_planner.core.search import dijkstra_tree
 
-NOMINAL_SPEED = 0.22   # [m/s] TurtleBot3 Burger top speed
+NOMINAL_SPEED = robot.MAX_LINEAR_SPEED   # [m/s] edge length -> time
 METHODS = ('value_iteration', 'policy_iteration')   # what RouteMDP.solve runs
 
 

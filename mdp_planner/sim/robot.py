@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mdp_planner.core import robot
+
 TWO_PI = 2.0 * math.pi
 
 
@@ -18,12 +20,12 @@ TWO_PI = 2.0 * math.pi
 class RobotConfig:
     """Differential-drive limits; defaults are a TurtleBot3 Burger (Nav2's tb3 params)."""
 
-    radius: float = 0.105  # [m] body radius
+    radius: float = robot.BODY_RADIUS  # [m] body radius
     height: float = 0.192  # [m] body height
-    max_linear: float = 0.22  # [m/s]
-    max_angular: float = 2.84  # [rad/s]
-    max_linear_accel: float = 2.5  # [m/s^2]
-    max_angular_accel: float = 3.2  # [rad/s^2]
+    max_linear: float = robot.MAX_LINEAR_SPEED  # [m/s]
+    max_angular: float = robot.MAX_ANGULAR_SPEED  # [rad/s]
+    max_linear_accel: float = robot.MAX_LINEAR_ACCEL  # [m/s^2]
+    max_angular_accel: float = robot.MAX_ANGULAR_ACCEL  # [rad/s^2]
 
     def clamp(self, v: float, omega: float):
         """Clamp a command to the velocity limits; returns ``(v [m/s], omega [rad/s])``."""
