@@ -276,7 +276,7 @@ def main():
                    '(repeatable; default 0)')
     p.add_argument('--model', action='append', default=[], metavar='PATH[,PATH]',
                    help='controller_node model_path of the td3 configurations, each a '
-                   'configuration (repeatable; default the shipped actor)')
+                   "configuration (repeatable; default controller_node's own)")
     p.add_argument('--maps', action='append', default=[], metavar='NAME[,NAME]',
                    help=f'only these maps: {", ".join(MAP_NAMES)} (default all)')
     p.add_argument('--footprint-only', action='store_true',

@@ -203,8 +203,8 @@ def main():
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--maps', default=','.join(MAP_NAMES))
     ap.add_argument('--controllers', default='pure_pursuit,td3')
-    ap.add_argument('--model', default=str(package_paths.shipped_actor()),
-                    help="controller_node's model_path (default: the shipped actor)")
+    ap.add_argument('--model', default=str(package_paths.controller_model()),
+                    help="controller_node's model_path (default: the node's own default)")
     ap.add_argument('--engine', default='planar')
     ap.add_argument('--scan-delay', type=int, default=0)
     ap.add_argument('--cmd-delay', type=int, default=0)

@@ -58,5 +58,20 @@ def shipped_model() -> Path:
 
 
 def shipped_actor() -> Path:
-    """The shipped model's actor alone (numpy, no torch needed), what controller_node runs."""
+    """The shipped model's actor alone (numpy arrays: acting with it needs no torch)."""
     return shipped_model().with_suffix('.npz')
+
+
+def controller_model() -> Path:
+    """controller_node's model for an empty ``model_path``: the .pt, or the .npz without torch.
+
+    The numpy actor spares the 1.6 s torch import, but with it the stack's first goal went
+    out before the nodes had all matched each other, and drives from a cold start took a
+    median 4.5 % longer (docs/benchmarks.md); the torch load gave them that time.
+    """
+    import importlib.util
+    try:
+        have_torch = importlib.util.find_spec('torch') is not None
+    except (ImportError, ValueError):
+        have_torch = False
+    return shipped_model() if have_torch else shipped_actor()

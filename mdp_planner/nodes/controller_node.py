@@ -14,7 +14,6 @@ reason, and what it publishes is finite and within the speed limits whatever cam
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import time
 from typing import TYPE_CHECKING, Optional
@@ -44,20 +43,6 @@ if TYPE_CHECKING:
 
 WATCHDOG_PERIOD = 0.25       # [s wall] how often the wall-clock watchdog looks
 WATCHDOG_MIN_SILENCE = 1.0   # [s wall] odometry silence that always stops the robot
-
-
-def _shipped_model_path() -> str:
-    """The shipped model: the torch file where torch is installed, else its numpy actor.
-
-    The numpy actor needs neither torch nor its 1.6 s import, but with it the stack's first
-    goal went out before the nodes had all matched each other, and drives from a cold start
-    took a median 4.5 % longer (docs/benchmarks.md); the torch load gave them that time.
-    """
-    try:
-        have_torch = importlib.util.find_spec('torch') is not None
-    except (ImportError, ValueError):
-        have_torch = False
-    return str(package_paths.shipped_model() if have_torch else package_paths.shipped_actor())
 
 
 def _stamp_ns(msg) -> int:
@@ -181,7 +166,7 @@ class ControllerNode(ManagedNode):
         if self.params['controller_type'] != 'td3':
             self.get_logger().info('controller: pure pursuit')
             return
-        path = self.params['model_path'].strip() or _shipped_model_path()
+        path = self.params['model_path'].strip() or str(package_paths.controller_model())
         try:
             model = load_policy(path)
         except ImportError as exc:
