@@ -341,6 +341,7 @@ def test_observation_equals_the_training_environment_s(ros, executor):
 
     from sensor_msgs.msg import LaserScan
 
+    from mdp_planner.core.local_control import ScanLayout, regulated_lookahead
     from mdp_planner.core.pure_pursuit import to_robot_frame
     from mdp_planner.tools.train import make_env
     ctrl = make_controller(executor, sim_time=False)
@@ -348,8 +349,9 @@ def test_observation_equals_the_training_environment_s(ros, executor):
     env = make_env('cluttered')
     obs, _ = env.reset(seed=4)
     lidar = env.nav.lidar
+    layout = ScanLayout(lidar.angles, lidar.range_min)
     rng = np.random.default_rng(0)
-    moving = 0
+    moving = shortened = 0
     for step in range(40):
         world = env.nav.world
         ranges = world.scan()
@@ -360,13 +362,17 @@ def test_observation_equals_the_training_environment_s(ros, executor):
                                ranges=array.array('f', ranges.tobytes()))
         ctrl._vel = (world.v, world.omega)
         pose = (world.x, world.y, world.yaw)
-        target = env.tracker.point_at(env.tracker.progress + ctrl.params['lookahead'])
+        # The target rule is the node's: its lookahead, shorter near obstacles ahead.
+        lookahead = regulated_lookahead(ranges.astype(np.float64), layout, ctrl.local.settings)
+        shortened += lookahead < ctrl.params['lookahead']
+        target = env.tracker.point_at(env.tracker.progress + lookahead)
         assert np.array_equal(ctrl.observation(to_robot_frame(target, pose)), obs), step
         moving += abs(world.v) > 0.05 and abs(world.omega) > 0.05
         obs, _, terminated, truncated, _ = env.step(rng.uniform([0.0, -1.0], [1.0, 1.0]))
         if terminated or truncated:
             break
     assert step >= 10 and moving >= 5
+    assert 5 <= shortened <= step, 'both targets: at the lookahead and closer'
     assert ctrl.params['lookahead'] == env.lookahead == ctrl.local.obs_config.lookahead
 
 

@@ -7,7 +7,8 @@ import pytest
 
 from mdp_planner.core.local_control import (RECOVERY_SPIN, ControlSettings, LocalController,
                                             ScanLayout, nearest_reading_angle, obstacle_within,
-                                            regulated_lookahead)
+                                            policy_target, regulated_lookahead)
+from mdp_planner.core.pure_pursuit import PathTracker
 
 LAYOUT = ScanLayout.regular(360, 0.0, 2 * math.pi / 360, 0.12)  # 1 degree a beam
 OPEN = np.full(360, np.inf)
@@ -66,11 +67,29 @@ class Policy:
 
     def __init__(self, action):
         self.action, self.calls = np.asarray(action, dtype=np.float32), 0
+        self.obs = None
 
     def predict(self, obs, deterministic=True):
         assert obs.shape == (29,) and np.isfinite(obs).all()
         self.calls += 1
+        self.obs = obs
         return self.action, None
+
+
+def test_the_policy_target_comes_closer_near_a_jamb():
+    path = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]
+    pose = (0.0, 0.0, 0.0)
+    assert np.allclose(policy_target(PathTracker(path), pose, OPEN, LAYOUT, S), [S.lookahead, 0])
+    jamb = scan(a=(40, 42, 0.2))  # 0.2 m away, 40 degrees to the left: not in the safety cone
+    assert np.allclose(policy_target(PathTracker(path), pose, jamb, LAYOUT, S), [0.3, 0.0])
+    turned = (0.9, 0.0, math.pi / 2)  # at the corner, facing the next leg
+    assert np.allclose(policy_target(PathTracker(path), turned, jamb, LAYOUT, S), [0.2, -0.1])
+    policy = Policy([0.5, 0.0])
+    ctl = LocalController(model=policy)
+    ctl.set_path(path)
+    assert ctl.step(pose, (0.0, 0.0), jamb, LAYOUT)[2] == 'td3'
+    expected = ctl.observation(jamb, LAYOUT, [0.3, 0.0], (0.0, 0.0))
+    assert np.array_equal(policy.obs, expected), 'the step steers to that target'
 
 
 def test_pure_pursuit_drives_and_arrives():

@@ -97,7 +97,7 @@ def obstacle_within(ranges: np.ndarray, layout: ScanLayout, settings: ControlSet
 
 def regulated_lookahead(ranges: np.ndarray, layout: ScanLayout,
                         settings: ControlSettings) -> float:
-    """Pure pursuit's lookahead [m], shortened near obstacles ahead.
+    """The lookahead [m] of pure pursuit and of the TD3 target, shortened near obstacles ahead.
 
     Pure pursuit cuts a corner by a fraction of its lookahead; where the nearest reading
     in the front half is close (a door jamb), a lookahead of LOOKAHEAD_PER_CLEARANCE times
@@ -111,6 +111,20 @@ def regulated_lookahead(ranges: np.ndarray, layout: ScanLayout,
     near = float(ranges[valid][front].min())
     return min(settings.lookahead,
                max(settings.recovery_lookahead, LOOKAHEAD_PER_CLEARANCE * near))
+
+
+def policy_target(tracker: PathTracker, pose, ranges: np.ndarray, layout: ScanLayout,
+                  settings: ControlSettings) -> np.ndarray:
+    """The TD3 actor's target (2,) [m, robot frame]: the path point a regulated lookahead on.
+
+    The point :func:`regulated_lookahead` ahead of ``tracker``'s progress: near a door
+    jamb it comes closer, so the policy turns where the path turns instead of cutting the
+    corner towards the jamb (with a fixed lookahead, the replay of the stack's drives grazed
+    jambs at 0.2 s of command latency). ``pose`` (x [m], y [m], yaw [rad]) is in the path's
+    frame. The training environment places its target by this rule too.
+    """
+    target = tracker.lookahead_point(pose[:2], regulated_lookahead(ranges, layout, settings))
+    return to_robot_frame(target, pose)
 
 
 def nearest_reading_angle(ranges: np.ndarray, layout: ScanLayout) -> float:
@@ -197,8 +211,9 @@ class LocalController:
         ranges = np.asarray(ranges, dtype=np.float64)
         careful = self.tracker.progress < self.careful_until
         if self.model is not None and not careful:
-            target = self.tracker.lookahead_point(pose[:2], s.lookahead)
-            v, omega = self.policy_command(ranges, layout, to_robot_frame(target, pose), vel)
+            v, omega = self.policy_command(ranges, layout,
+                                           policy_target(self.tracker, pose, ranges, layout, s),
+                                           vel)
             mode = 'td3'
         else:
             self.pursuit.lookahead = (s.recovery_lookahead if careful

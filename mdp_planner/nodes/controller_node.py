@@ -3,7 +3,8 @@
 Follows ``route`` (the latched ``plan`` until a route arrives; both in the map frame) on
 the robot's map-frame pose (:class:`~mdp_planner.nodes.localization.MapPose`: TF or
 ``amcl_pose``), with velocities from ``odom`` and the ``scan``: at ``control_rate`` Hz it
-steers to the point ``lookahead`` ahead on the path, by the TD3 actor on
+steers to the point ``lookahead`` ahead on the path (closer near obstacles ahead), by the
+TD3 actor on
 :mod:`mdp_planner.core.observation` (the contract it was trained on) or by pure pursuit
 (also the fallback when no model loads), and publishes ``cmd_vel``. A scan reading within
 ``safety_distance`` of the direction of travel turns forward motion into a slow back-off
@@ -62,7 +63,9 @@ class ControllerNode(ManagedNode):
                   '(.pt, needs torch); empty = the shipped model (.pt, or its .npz actor '
                   'where torch is not installed)'),
             Param('lookahead', d.lookahead, 'Distance ahead on the path of the point steered '
-                  'to [m]', low=0.05, high=5.0),
+                  'to [m]; both controllers shorten it near obstacles ahead (1.5x the '
+                  'nearest reading in the front half, at least recovery_lookahead)',
+                  low=0.05, high=5.0),
             Param('goal_tolerance', d.goal_tolerance, 'Stop within this distance of the goal '
                   '[m]', low=0.01, high=2.0),
             Param('max_linear_speed', d.max_linear_speed, 'Forward speed limit [m/s]',

@@ -35,10 +35,11 @@ import torch
 
 from mdp_planner import package_paths
 from mdp_planner.core.graph import Graph
+from mdp_planner.core.local_control import ControlSettings, ScanLayout, policy_target
 from mdp_planner.core.observation import ObservationConfig, command_to_action, set_target
 from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.core.policy import SUFFIX, ActorPolicy
-from mdp_planner.core.pure_pursuit import PathTracker, PurePursuit, to_robot_frame
+from mdp_planner.core.pure_pursuit import PathTracker, PurePursuit
 from mdp_planner.core.search import dijkstra
 from mdp_planner.core.td3 import TD3
 
@@ -126,7 +127,9 @@ class RouteFollowEnv(gym.Wrapper):
 
     Each reset plans a route (:func:`plan_route`) from the start to the episode's target.
     The observation's target entries are those of the point ``lookahead`` [m] ahead of the
-    robot's progress on the route (``max_target_distance`` of the env normalises them),
+    robot's progress on the route, closer near obstacles ahead, as controller_node places it
+    (:func:`~mdp_planner.core.local_control.policy_target`; ``max_target_distance`` of the
+    env normalises them),
     and the env's straight-line progress reward is replaced by progress along the route.
     The episode limit grows with the route: at least the env's ``max_steps``, and the time
     to drive the route at half the top speed plus 10 s. ``info['route']`` holds the route,
@@ -136,6 +139,9 @@ class RouteFollowEnv(gym.Wrapper):
     def __init__(self, env, lookahead: float = OBS_CONFIG['lookahead']):
         super().__init__(env)
         self.lookahead = float(lookahead)
+        lidar = env.unwrapped.lidar
+        self._layout = ScanLayout(lidar.angles, lidar.range_min)
+        self._target_rule = ControlSettings(lookahead=self.lookahead)
         self._base_max_steps = env.unwrapped.max_steps
         self.tracker: Optional[PathTracker] = None
         self._progress = 0.0
@@ -151,9 +157,9 @@ class RouteFollowEnv(gym.Wrapper):
         return (w.x, w.y, w.yaw)
 
     def _rewrite(self, obs):
-        pose = self._pose()
-        target = self.tracker.lookahead_point(pose[:2], self.lookahead)
-        return set_target(obs.copy(), to_robot_frame(target, pose), self.nav.obs_config)
+        target = policy_target(self.tracker, self._pose(), self.nav._ranges, self._layout,
+                               self._target_rule)
+        return set_target(obs.copy(), target, self.nav.obs_config)
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
