@@ -5,7 +5,8 @@
   the start pose, 10 Hz) and publishes a goal on ``goal_pose`` every 50 ms for
   ``--planner-minutes``. A goal is answered when a plan ending at it arrives (latency:
   sent to received), superseded when planner_node says so on /rosout; any other is lost.
-  Resident memory of each node process every 10 s.
+  Resident memory of each node process every 10 s, and planner_node's own planning time
+  (from its log lines): the rest of the latency is the messages and the executors.
 - stack: ``stack --serve`` on warehouse (a process per node, the shipped params: odometry
   drift on) and, here, the stack's own StackMonitor sending a new goal at each arrival
   (``scenarios.sample_tour``: 2-5 m on from the last) for ``--stack-minutes`` of sim time.
@@ -45,6 +46,7 @@ GOAL_TIMEOUT = 150.0  # [s sim] stack part: a goal not reached by then counts as
 TARGET = {'p99_ms': 15.0, 'max_ms': 50.0, 'growth_mb_per_h': 10.0}
 QUIET = ['--ros-args', '--disable-stdout-logs']  # this process's nodes: tqdm is the output
 SUPERSEDED = re.compile(r'(\d+) goal\(s\) superseded')
+PLANNED_IN = re.compile(r'^plan: .* in ([0-9.]+) ms$')  # planner_node's own planning time
 
 
 def rss_samples(pids: dict) -> dict:
@@ -177,11 +179,16 @@ def part_planner(minutes: float, seed: int, workdir: str) -> dict:
                     if client.key(*xy) in client.latency]) * 1e3
     answered = len(lat)
     lost = len(goals) - answered - client.superseded
+    planning = np.array([float(m.group(1)) for m in map(PLANNED_IN.match, client.planner_lines)
+                         if m])
     return {'map': 'warehouse', 'rate_hz': GOAL_RATE, 'minutes': minutes,
             'goals': len(goals), 'answered': answered, 'superseded': client.superseded,
             'lost': lost, 'empty_plans': client.empty,
             'p50_ms': float(np.percentile(lat, 50)), 'p99_ms': float(np.percentile(lat, 99)),
-            'max_ms': float(lat.max()), 'memory_mb': memory}
+            'max_ms': float(lat.max()),
+            'planning_p50_ms': float(np.percentile(planning, 50)),
+            'planning_p99_ms': float(np.percentile(planning, 99)),
+            'planning_max_ms': float(planning.max()), 'memory_mb': memory}
 
 
 # ---------------------------------------------------------------------- stack
@@ -279,6 +286,10 @@ def table(results) -> str:
                   f'| latency p50 / p99 / max [ms] | {p["p50_ms"]:.1f} / {p["p99_ms"]:.1f} / '
                   f'{p["max_ms"]:.1f} | p99 <= {TARGET["p99_ms"]:g}, max <= '
                   f'{TARGET["max_ms"]:g} |']
+        if 'planning_p50_ms' in p:
+            lines.append(f'| of which planning in planner_node, p50 / p99 / max [ms] | '
+                         f'{p["planning_p50_ms"]:.1f} / {p["planning_p99_ms"]:.1f} / '
+                         f'{p["planning_max_ms"]:.1f} | |')
         first, last = p['memory_mb'][0], p['memory_mb'][-1]
         for name in ('map_node', 'planner_node'):
             lines.append(f'| {name} resident memory, start -> end [MB] | {first[name]} -> '
