@@ -181,14 +181,16 @@ def part_planner(minutes: float, seed: int, workdir: str) -> dict:
     lost = len(goals) - answered - client.superseded
     planning = np.array([float(m.group(1)) for m in map(PLANNED_IN.match, client.planner_lines)
                          if m])
+    # No plan lines (planner_node logging above info): the row is left out, not a crash.
+    split = {} if not len(planning) else {
+        'planning_p50_ms': float(np.percentile(planning, 50)),
+        'planning_p99_ms': float(np.percentile(planning, 99)),
+        'planning_max_ms': float(planning.max())}
     return {'map': 'warehouse', 'rate_hz': GOAL_RATE, 'minutes': minutes,
             'goals': len(goals), 'answered': answered, 'superseded': client.superseded,
             'lost': lost, 'empty_plans': client.empty,
             'p50_ms': float(np.percentile(lat, 50)), 'p99_ms': float(np.percentile(lat, 99)),
-            'max_ms': float(lat.max()),
-            'planning_p50_ms': float(np.percentile(planning, 50)),
-            'planning_p99_ms': float(np.percentile(planning, 99)),
-            'planning_max_ms': float(planning.max()), 'memory_mb': memory}
+            'max_ms': float(lat.max()), **split, 'memory_mb': memory}
 
 
 # ---------------------------------------------------------------------- stack
