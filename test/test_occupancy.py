@@ -238,6 +238,21 @@ def test_segments_agree_with_dense_reference():
     assert 0.2 < exact.mean() < 0.9
 
 
+def test_segments_free_equals_its_plain_specification():
+    """The piecewise box test gives exactly the whole-segment traversal's answer."""
+    grid = OccupancyGrid.from_yaml(str(MAPS / 'warehouse.yaml')).inflate(0.2)
+    rng = np.random.default_rng(7)
+    xmin, ymin, xmax, ymax = grid.bounds()
+    for spread in (0.05, 0.5, 3.0, 20.0):  # [m] from within a cell to across the map
+        p = rng.uniform([xmin, ymin], [xmax, ymax], (4000, 2))
+        q = p + rng.normal(0.0, spread, (4000, 2))
+        # Ends on grid lines and lattice corners, where rounding would show first.
+        q[:500] = np.round(q[:500] / grid.resolution) * grid.resolution
+        fast, plain = grid.segments_free(p, q), grid.segments_free_plain(p, q)
+        assert np.array_equal(fast, plain), spread
+        assert 0.0 < fast.mean() < 1.0
+
+
 def test_segments_grazing_corners():
     data = np.zeros((4, 4), np.int8)
     data[1, 1] = 100  # cell (col 1, row 1) spans [1, 2) x [1, 2) in cell units

@@ -22,7 +22,7 @@ OCCUPIED = 100
 UNKNOWN = -1
 LETHAL_THRESHOLD = 65  # [%] occupancy at or above which a cell blocks the robot
 MODES = ('trinary', 'scale', 'raw')
-SEGMENT_SPLITS = 3  # halvings of a segment near obstacles before cell traversal
+SEGMENT_PIECE = 8.0  # [cells] segments_free counts the box of pieces this long a side
 
 # Limits of what a map file (or message) may hold. A real building at 5 cm is a few
 # million cells; the limits stop a crafted file from taking the host's memory or time.
@@ -279,42 +279,65 @@ class OccupancyGrid:
         Exact at grid resolution: every cell the segment passes through, plus the cells of
         both end points, is tested (the cells of an Amanatides & Woo 1987 grid traversal,
         found from the grid-line crossings, vectorised over all segments at once).
-        A segment whose cell bounding box holds no blocked cell (an O(1) summed-area
-        lookup) is free without traversal; the others are halved a few times so that only
-        the pieces near obstacles are traversed cell by cell. Same answer, less work.
+        Each segment is cut into pieces of at most ``SEGMENT_PIECE`` cells a side, and each
+        piece's cell bounding box is counted in O(1) (a summed-area table): a box with no
+        blocked cell clears its piece, a box with only blocked cells blocks its segment
+        (the piece crosses at least its own end cell), and only the pieces in between are
+        traversed cell by cell. :meth:`segments_free_plain` traverses every segment whole:
+        the same answer, the specification this is tested equal to.
         """
         a = self.world_to_continuous(p)
         b = self.world_to_continuous(q)
-        n = len(a)
-        if n == 0:
-            return np.zeros(0, dtype=bool)
-        # Both end points inside the (convex) grid put the whole segment inside it; an end
-        # point outside lies in a cell that is not free, so such a segment is never free.
-        size = np.array([self.width, self.height], dtype=np.float64)
-        result = ((a >= 0.0) & (a < size) & (b >= 0.0) & (b < size)).all(axis=1)
-        idx = np.flatnonzero(result)
-        if len(idx) == 0:
+        result = self._inside(a, b)
+        owner = np.flatnonzero(result)
+        if len(owner) == 0:
             return result
-        blocked = self.blocked(allow_unknown)
+        # Pieces: segment i from a[i] to b[i] in k[i] equal parts.
+        a, b = a[owner], b[owner]
+        k = np.maximum(np.ceil(np.abs(b - a).max(axis=1) / SEGMENT_PIECE), 1).astype(np.int64)
+        owner = np.repeat(owner, k)
+        j = np.arange(len(owner)) - np.repeat(np.cumsum(k) - k, k)  # part 0..k-1
+        kk = np.repeat(k, k)
+        ra, rd = np.repeat(a, k, axis=0), np.repeat(b - a, k, axis=0)
+        # Both ends from the same fractions, so neighbouring parts share their end exactly.
+        pa = ra + (j / kk)[:, None] * rd
+        pb = np.where((j + 1 == kk)[:, None], np.repeat(b, k, axis=0),
+                      ra + ((j + 1) / kk)[:, None] * rd)
+        lo = np.floor(np.minimum(pa, pb)).astype(np.int64)
+        hi = np.floor(np.maximum(pa, pb)).astype(np.int64) + 1
         table = self._blocked_table(allow_unknown)
-        owner, pa, pb = idx, a[idx], b[idx]
-        for _ in range(SEGMENT_SPLITS + 1):
-            lo = np.floor(np.minimum(pa, pb)).astype(np.int64)
-            hi = np.floor(np.maximum(pa, pb)).astype(np.int64) + 1
-            count = (table[hi[:, 1], hi[:, 0]] - table[lo[:, 1], hi[:, 0]]
-                     - table[hi[:, 1], lo[:, 0]] + table[lo[:, 1], lo[:, 0]])
-            busy = count > 0
-            owner, pa, pb = owner[busy], pa[busy], pb[busy]
-            if len(owner) == 0 or _ == SEGMENT_SPLITS:
-                break
-            mid = 0.5 * (pa + pb)
-            owner = np.concatenate([owner, owner])
-            pa, pb = np.concatenate([pa, mid]), np.concatenate([mid, pb])
-        if len(owner):
-            seg, cells = traversed_cells(pa, pb)
-            hit = blocked.ravel()[cells[:, 1] * self.width + cells[:, 0]]
+        count = (table[hi[:, 1], hi[:, 0]] - table[lo[:, 1], hi[:, 0]]
+                 - table[hi[:, 1], lo[:, 0]] + table[lo[:, 1], lo[:, 0]])
+        area = (hi[:, 0] - lo[:, 0]) * (hi[:, 1] - lo[:, 1])
+        result[owner[count == area]] = False
+        mixed = (count > 0) & (count < area) & result[owner]
+        if mixed.any():
+            owner = owner[mixed]
+            seg, cells = traversed_cells(pa[mixed], pb[mixed])
+            hit = self.blocked(allow_unknown).ravel()[cells[:, 1] * self.width + cells[:, 0]]
             result[owner[seg[hit]]] = False
         return result
+
+    def segments_free_plain(self, p, q, allow_unknown: bool = False) -> np.ndarray:
+        """:meth:`segments_free` by traversing every segment whole (its specification)."""
+        a = self.world_to_continuous(p)
+        b = self.world_to_continuous(q)
+        result = self._inside(a, b)
+        idx = np.flatnonzero(result)
+        if len(idx):
+            seg, cells = traversed_cells(a[idx], b[idx])
+            hit = self.blocked(allow_unknown).ravel()[cells[:, 1] * self.width + cells[:, 0]]
+            result[idx[seg[hit]]] = False
+        return result
+
+    def _inside(self, a, b) -> np.ndarray:
+        """Boolean (N,): both ends (continuous cell coordinates) lie inside the grid.
+
+        The grid is convex, so such a segment lies inside; an end outside lies in a cell
+        that is not free, so any other segment is never free.
+        """
+        size = np.array([self.width, self.height], dtype=np.float64)
+        return ((a >= 0.0) & (a < size) & (b >= 0.0) & (b < size)).all(axis=1)
 
     def _blocked_table(self, allow_unknown: bool) -> np.ndarray:
         """Summed-area table (H+1, W+1) of ``blocked``: ``t[r, c]`` counts rows < r, cols < c."""
