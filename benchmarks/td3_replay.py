@@ -16,7 +16,9 @@ rest).
 
 ``--scan-delay`` / ``--cmd-delay`` [control periods] add the ROS loop's latencies (the
 scan the controller sees is that many periods old; the command takes effect that many
-periods late), to measure what latency alone costs.
+periods late), to measure what latency alone costs. ``--walkers N`` puts the stack
+benchmark's walkers on each drive (the same people, seeded by map and pair); the route
+stays the plan, as decision_node would keep it unless it takes a person for a blocker.
 """
 
 from __future__ import annotations
@@ -45,8 +47,9 @@ from mdp_planner.core.occupancy import OccupancyGrid  # noqa: E402
 from mdp_planner.core.policy import load_policy  # noqa: E402
 from mdp_planner.core.polyline import path_length  # noqa: E402
 from mdp_planner.core.roadmap import RoadmapSettings, build_roadmap  # noqa: E402
+from mdp_planner.sim.walkers import WALKER_RADIUS  # noqa: E402
 from mdp_planner.sim.world import LidarConfig, RobotConfig, World  # noqa: E402
-from mdp_planner.tools.scenarios import sample_start_goal  # noqa: E402
+from mdp_planner.tools.scenarios import sample_start_goal, walkers_across  # noqa: E402
 
 MAPS = ROOT / 'config' / 'maps'
 MAP_NAMES = ('tb3_sandbox', 'depot', 'warehouse', 'office')
@@ -100,14 +103,16 @@ def path_heading(tracker):
 
 
 def drive(grid, start, plan, controller, timeout=90.0, engine='planar', scan_delay=0,
-          cmd_delay=0, drift=0.0):
+          cmd_delay=0, drift=0.0, walkers=None):
     """Drive ``plan`` from ``start``: a dict with the time and per-phase figures.
 
-    ``controller`` is ``(LocalController, control period [s])``, as :func:`node_controller`.
+    ``controller`` is ``(LocalController, control period [s])``, as :func:`node_controller`;
+    ``walkers`` rows of ``[x0, y0, x1, y1, speed]`` [m, m/s] (World's walkers).
     """
     controller, period = controller
     robot, lidar = RobotConfig(), LidarConfig()
-    world = World(grid, robot, lidar, physics_dt=0.01, engine=engine)
+    world = World(grid, robot, lidar, physics_dt=0.01, engine=engine,
+                  walkers=walkers if walkers else None)
     world.reset(start)
     layout = ScanLayout(lidar.angles, lidar.range_min)
     controller.set_path(plan)
@@ -170,30 +175,40 @@ def drive(grid, start, plan, controller, timeout=90.0, engine='planar', scan_del
             'collisions': int(collisions), 'trace': rows}
 
 
-def scenarios(names, pairs, seed=0):
-    """[(map name, grid, pair index, start, goal, plan points)] as the stack drives them."""
+def scenarios(names, pairs, seed=0, walkers=0):
+    """[(map name, grid, pair, start, goal, plan points, walkers)] as the stack drives them.
+
+    The walkers (up to ``walkers`` per drive) are the stack benchmark's: drawn by
+    ``walkers_across`` from a generator seeded by seed, map and pair.
+    """
     out = []
     grids = load_maps(names, seed)
     for name, grid in grids.items():
         planner = make_planner(grid, seed)
         settings = PlanSettings()
+        walk_grid = grid.inflate(WALKER_RADIUS)
         scen = sample_start_goal(grid, pairs, seed=seed, min_distance=2.0, max_distance=6.0)
         for i, (start, goal) in enumerate(scen):
             plan = planner.plan(start[:2], goal[:2], settings)
             if not plan.ok:
                 print(f'{name} {i}: no plan ({plan.error})', file=sys.stderr)
                 continue
-            out.append((name, grid, i, start, goal, plan.points))
+            people = []
+            if walkers:
+                rng = np.random.default_rng([seed, MAP_NAMES.index(name), i])
+                people = walkers_across(walk_grid, start, goal, walkers, rng)
+            out.append((name, grid, i, start, goal, plan.points, people))
     return out
 
 
 def summary(rows):
-    """Median, mean and p90 of the time ratios of the arrived drives."""
+    """Median, mean and p90 of the arrived drives' time ratios; drives with contacts."""
     r = np.array([x['ratio'] for x in rows if x['success']])
     if not len(r):
         return 'n/a'
+    touched = sum(1 for x in rows if x['collisions'])
     return (f'n {len(rows)} ok {len(r)} median {np.median(r):.3f} mean {r.mean():.3f} '
-            f'p90 {np.percentile(r, 90):.3f}')
+            f'p90 {np.percentile(r, 90):.3f} contacts {touched}')
 
 
 def main():
@@ -209,6 +224,8 @@ def main():
     ap.add_argument('--scan-delay', type=int, default=0)
     ap.add_argument('--cmd-delay', type=int, default=0)
     ap.add_argument('--drift', type=float, default=0.0, help='odometry twist scale error')
+    ap.add_argument('--walkers', type=int, default=0,
+                    help="walkers per drive (0-3), the stack benchmark's")
     ap.add_argument('--lookahead', type=float, default=None)
     ap.add_argument('--goal-tolerance', type=float, default=None)
     ap.add_argument('--out', default=None, help='JSON of the rows (traces left out)')
@@ -221,18 +238,19 @@ def main():
         params['lookahead'] = args.lookahead
     if args.goal_tolerance is not None:
         params['goal_tolerance'] = args.goal_tolerance
-    scen = scenarios(args.maps.split(','), args.pairs, args.seed)
+    scen = scenarios(args.maps.split(','), args.pairs, args.seed, args.walkers)
     results = {c: [] for c in args.controllers.split(',')}
     t0 = time.monotonic()
-    for name, grid, i, start, goal, plan in scen:
+    for name, grid, i, start, goal, plan, people in scen:
         line = [f'{name:12s} {i:2d} plan {path_length(plan):5.2f} m']
         for c in results:
             ctl = node_controller(c, model, params)
             res = drive(grid, start, plan, ctl, engine=args.engine,
                         scan_delay=args.scan_delay, cmd_delay=args.cmd_delay,
-                        drift=args.drift)
+                        drift=args.drift, walkers=people)
             res.update(map=name, pair=i, start=start.tolist(), goal=goal.tolist(),
-                       plan=np.round(plan, 3).tolist())
+                       plan=np.round(plan, 3).tolist(),
+                       walkers=[[float(v) for v in w] for w in people])
             results[c].append(res)
             pt = res['phase_time']
             line.append(f"{c} {res['ratio']:.2f} (s {pt['start']:.1f} m {pt['middle']:.1f} "
