@@ -6,7 +6,8 @@
   ``--planner-minutes``. A goal is answered when a plan ending at it arrives (latency:
   sent to received), superseded when planner_node says so on /rosout; any other is lost.
   Resident memory of each node process every 10 s, and planner_node's own planning time
-  (from its log lines): the rest of the latency is the messages and the executors.
+  (from its log lines): the rest of the latency is the messages and the executors. Then
+  the same plans again without ROS (``GlobalPlanner`` in this process, CPU time).
 - stack: ``stack --serve`` on warehouse (a process per node, the shipped params: odometry
   drift on) and, here, the stack's own StackMonitor sending a new goal at each arrival
   (``scenarios.sample_tour``: 2-5 m on from the last) for ``--stack-minutes`` of sim time.
@@ -25,6 +26,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import fields
 
 import numpy as np
 from tqdm import tqdm
@@ -32,8 +34,11 @@ from tqdm import tqdm
 from cpu import node_pids
 from stack import MAPS, ROOT, STACK, bench_environment, rss_of_tree, stop
 
+from mdp_planner import package_paths
 from mdp_planner.bringup import child_process, interrupt, node_command
+from mdp_planner.core.global_planner import GlobalPlanner, PlanSettings
 from mdp_planner.core.occupancy import OccupancyGrid
+from mdp_planner.core.roadmap import RoadmapSettings, build_roadmap
 from mdp_planner.tools.record import RunRecord
 from mdp_planner.tools.scenarios import sample_poses, sample_tour
 
@@ -158,6 +163,10 @@ def part_planner(minutes: float, seed: int, workdir: str) -> dict:
             time.sleep(1.0)
             if time.monotonic() > deadline:
                 raise RuntimeError('planner_node answered no goal')
+        time.sleep(0.5)  # its log lines land
+        # The warm-up goal, resent each second until answered, is not one of the goals: a
+        # copy of it superseded by the next made the lost count -1 (seen in a 5-min run).
+        warm_lines, client.superseded = len(client.planner_lines), 0
         period = 1.0 / GOAL_RATE
         t0 = next_rss = time.monotonic()
         for i, xy in enumerate(tqdm(goals, desc='planner soak', file=sys.stderr)):
@@ -179,8 +188,8 @@ def part_planner(minutes: float, seed: int, workdir: str) -> dict:
                     if client.key(*xy) in client.latency]) * 1e3
     answered = len(lat)
     lost = len(goals) - answered - client.superseded
-    planning = np.array([float(m.group(1)) for m in map(PLANNED_IN.match, client.planner_lines)
-                         if m])
+    planning = np.array([float(m.group(1)) for m in
+                         map(PLANNED_IN.match, client.planner_lines[warm_lines:]) if m])
     # No plan lines (planner_node logging above info): the row is left out, not a crash.
     split = {} if not len(planning) else {
         'planning_p50_ms': float(np.percentile(planning, 50)),
@@ -190,7 +199,32 @@ def part_planner(minutes: float, seed: int, workdir: str) -> dict:
             'goals': len(goals), 'answered': answered, 'superseded': client.superseded,
             'lost': lost, 'empty_plans': client.empty,
             'p50_ms': float(np.percentile(lat, 50)), 'p99_ms': float(np.percentile(lat, 99)),
-            'max_ms': float(lat.max()), **split, 'memory_mb': memory}
+            'max_ms': float(lat.max()), **split, **core_planning(grid, start, goals),
+            'memory_mb': memory}
+
+
+def core_planning(grid, start, goals) -> dict:
+    """The same plans without ROS: GlobalPlanner in this process, map_node's roadmap.
+
+    Planning time [ms] per goal as this thread's CPU time (steadier than wall time on a
+    shared machine), percentiles over the goals: what planner_node's worker would take
+    with the interpreter to itself.
+    """
+    values = package_paths.shipped_parameters('planner_node')
+    settings = PlanSettings(**{f.name: values[f.name] for f in fields(PlanSettings)
+                               if f.name in values})
+    planner = GlobalPlanner()
+    planner.set_map(grid)
+    planner.set_roadmap(build_roadmap(
+        grid, RoadmapSettings.from_dict(package_paths.shipped_parameters('map_node'))))
+    planner.prepare(settings)
+    ms = []
+    for xy in tqdm(goals, desc='same plans without ROS', file=sys.stderr):
+        t0 = time.thread_time()
+        planner.plan(start[:2], xy, settings)
+        ms.append((time.thread_time() - t0) * 1e3)
+    return {'core_p50_ms': float(np.percentile(ms, 50)),
+            'core_p99_ms': float(np.percentile(ms, 99)), 'core_max_ms': float(np.max(ms))}
 
 
 # ---------------------------------------------------------------------- stack
@@ -292,6 +326,10 @@ def table(results) -> str:
             lines.append(f'| of which planning in planner_node, p50 / p99 / max [ms] | '
                          f'{p["planning_p50_ms"]:.1f} / {p["planning_p99_ms"]:.1f} / '
                          f'{p["planning_max_ms"]:.1f} | |')
+        if 'core_p50_ms' in p:
+            lines.append(f'| the same plans without ROS (CPU time), p50 / p99 / max [ms] | '
+                         f'{p["core_p50_ms"]:.1f} / {p["core_p99_ms"]:.1f} / '
+                         f'{p["core_max_ms"]:.1f} | |')
         first, last = p['memory_mb'][0], p['memory_mb'][-1]
         for name in ('map_node', 'planner_node'):
             lines.append(f'| {name} resident memory, start -> end [MB] | {first[name]} -> '
