@@ -279,43 +279,35 @@ class OccupancyGrid:
         Exact at grid resolution: every cell the segment passes through, plus the cells of
         both end points, is tested (the cells of an Amanatides & Woo 1987 grid traversal,
         found from the grid-line crossings, vectorised over all segments at once).
-        Each segment is cut into pieces of at most ``SEGMENT_PIECE`` cells a side, and each
-        piece's cell bounding box is counted in O(1) (a summed-area table): a box with no
-        blocked cell clears its piece, a box with only blocked cells blocks its segment
-        (the piece crosses at least its own end cell), and only the pieces in between are
-        traversed cell by cell. :meth:`segments_free_plain` traverses every segment whole:
-        the same answer, the specification this is tested equal to.
+        Boxes first: each segment's cell bounding box is counted in O(1) (a summed-area
+        table). A box with no blocked cell clears its segment; one with only blocked cells
+        blocks it (the segment crosses at least its own end cell). The others are cut
+        into pieces of at most ``SEGMENT_PIECE`` cells a side, whose boxes are counted the
+        same way, and only the pieces still mixed are traversed cell by cell.
+        :meth:`segments_free_plain` traverses every segment whole: the same answer, the
+        specification this is tested equal to.
         """
         a = self.world_to_continuous(p)
         b = self.world_to_continuous(q)
         result = self._inside(a, b)
         owner = np.flatnonzero(result)
-        if len(owner) == 0:
-            return result
-        # Pieces: segment i from a[i] to b[i] in k[i] equal parts.
-        a, b = a[owner], b[owner]
-        k = np.maximum(np.ceil(np.abs(b - a).max(axis=1) / SEGMENT_PIECE), 1).astype(np.int64)
-        owner = np.repeat(owner, k)
-        j = np.arange(len(owner)) - np.repeat(np.cumsum(k) - k, k)  # part 0..k-1
-        kk = np.repeat(k, k)
-        ra, rd = np.repeat(a, k, axis=0), np.repeat(b - a, k, axis=0)
-        # Both ends from the same fractions, so neighbouring parts share their end exactly.
-        pa = ra + (j / kk)[:, None] * rd
-        pb = np.where((j + 1 == kk)[:, None], np.repeat(b, k, axis=0),
-                      ra + ((j + 1) / kk)[:, None] * rd)
-        lo = np.floor(np.minimum(pa, pb)).astype(np.int64)
-        hi = np.floor(np.maximum(pa, pb)).astype(np.int64) + 1
         table = self._blocked_table(allow_unknown)
-        count = (table[hi[:, 1], hi[:, 0]] - table[lo[:, 1], hi[:, 0]]
-                 - table[hi[:, 1], lo[:, 0]] + table[lo[:, 1], lo[:, 0]])
-        area = (hi[:, 0] - lo[:, 0]) * (hi[:, 1] - lo[:, 1])
-        result[owner[count == area]] = False
-        mixed = (count > 0) & (count < area) & result[owner]
-        if mixed.any():
-            owner = owner[mixed]
-            seg, cells = traversed_cells(pa[mixed], pb[mixed])
-            hit = self.blocked(allow_unknown).ravel()[cells[:, 1] * self.width + cells[:, 0]]
-            result[owner[seg[hit]]] = False
+        owner, a, b = _box_test(table, result, owner, a[owner], b[owner])
+        if len(owner):
+            # Segment i from a[i] to b[i] in k[i] equal parts.
+            k = np.maximum(np.ceil(np.abs(b - a).max(axis=1) / SEGMENT_PIECE), 1).astype(int)
+            owner, kk = np.repeat(owner, k), np.repeat(k, k)
+            j = np.arange(len(owner)) - np.repeat(np.cumsum(k) - k, k)  # part 0..k-1
+            ra, rd = np.repeat(a, k, axis=0), np.repeat(b - a, k, axis=0)
+            # Both ends from the same fractions, so neighbouring parts share an end exactly.
+            pa = ra + (j / kk)[:, None] * rd
+            pb = np.where((j + 1 == kk)[:, None], np.repeat(b, k, axis=0),
+                          ra + ((j + 1) / kk)[:, None] * rd)
+            owner, pa, pb = _box_test(table, result, owner, pa, pb)
+            if len(owner):
+                seg, cells = traversed_cells(pa, pb)
+                hit = self.blocked(allow_unknown).ravel()[cells[:, 1] * self.width + cells[:, 0]]
+                result[owner[seg[hit]]] = False
         return result
 
     def segments_free_plain(self, p, q, allow_unknown: bool = False) -> np.ndarray:
@@ -351,6 +343,23 @@ class OccupancyGrid:
             table[1:, 1:] = inner
             self._cache[key] = table
         return self._cache[key]
+
+
+def _box_test(table, result, owner, a, b):
+    """Decide segments (or pieces) a[i] -> b[i] [cells] of segment ``owner[i]`` by their box.
+
+    Counts the blocked cells of each cell bounding box in the summed-area ``table``: none
+    leaves ``result`` as it is, all of them sets ``result[owner]`` False. Returns
+    ``(owner, a, b)`` of the mixed boxes whose segment is still free: those need a closer look.
+    """
+    lo = np.floor(np.minimum(a, b)).astype(np.int64)
+    hi = np.floor(np.maximum(a, b)).astype(np.int64) + 1
+    count = (table[hi[:, 1], hi[:, 0]] - table[lo[:, 1], hi[:, 0]]
+             - table[hi[:, 1], lo[:, 0]] + table[lo[:, 1], lo[:, 0]])
+    area = (hi[:, 0] - lo[:, 0]) * (hi[:, 1] - lo[:, 1])
+    result[owner[count == area]] = False
+    mixed = (count > 0) & (count < area) & result[owner]
+    return owner[mixed], a[mixed], b[mixed]
 
 
 def traversed_cells(a: np.ndarray, b: np.ndarray):
