@@ -294,20 +294,8 @@ class OccupancyGrid:
         table = self._blocked_table(allow_unknown)
         owner, a, b = _box_test(table, result, owner, a[owner], b[owner])
         if len(owner):
-            # Segment i from a[i] to b[i] in k[i] equal parts.
-            k = np.maximum(np.ceil(np.abs(b - a).max(axis=1) / SEGMENT_PIECE), 1).astype(int)
-            owner, kk = np.repeat(owner, k), np.repeat(k, k)
-            j = np.arange(len(owner)) - np.repeat(np.cumsum(k) - k, k)  # part 0..k-1
-            ra, rd = np.repeat(a, k, axis=0), np.repeat(b - a, k, axis=0)
-            # Both ends from the same fractions, so neighbouring parts share an end exactly.
-            pa = ra + (j / kk)[:, None] * rd
-            pb = np.where((j + 1 == kk)[:, None], np.repeat(b, k, axis=0),
-                          ra + ((j + 1) / kk)[:, None] * rd)
-            owner, pa, pb = _box_test(table, result, owner, pa, pb)
-            if len(owner):
-                seg, cells = traversed_cells(pa, pb)
-                hit = self.blocked(allow_unknown).ravel()[cells[:, 1] * self.width + cells[:, 0]]
-                result[owner[seg[hit]]] = False
+            owner, a, b = _box_test(table, result, *_pieces(owner, a, b))
+        self._traverse(result, owner, a, b, allow_unknown)
         return result
 
     def segments_free_plain(self, p, q, allow_unknown: bool = False) -> np.ndarray:
@@ -315,12 +303,16 @@ class OccupancyGrid:
         a = self.world_to_continuous(p)
         b = self.world_to_continuous(q)
         result = self._inside(a, b)
-        idx = np.flatnonzero(result)
-        if len(idx):
-            seg, cells = traversed_cells(a[idx], b[idx])
-            hit = self.blocked(allow_unknown).ravel()[cells[:, 1] * self.width + cells[:, 0]]
-            result[idx[seg[hit]]] = False
+        owner = np.flatnonzero(result)
+        self._traverse(result, owner, a[owner], b[owner], allow_unknown)
         return result
+
+    def _traverse(self, result, owner, a, b, allow_unknown: bool):
+        """Set ``result[owner[i]]`` False where a[i] -> b[i] [cells] crosses a blocked cell."""
+        if len(owner):
+            seg, cells = traversed_cells(a, b)
+            hit = self.blocked(allow_unknown).ravel()[cells[:, 1] * self.width + cells[:, 0]]
+            result[owner[seg[hit]]] = False
 
     def _inside(self, a, b) -> np.ndarray:
         """Boolean (N,): both ends (continuous cell coordinates) lie inside the grid.
@@ -343,6 +335,22 @@ class OccupancyGrid:
             table[1:, 1:] = inner
             self._cache[key] = table
         return self._cache[key]
+
+
+def _pieces(owner, a, b):
+    """Segments a[i] -> b[i] [cells] cut into parts of at most SEGMENT_PIECE cells a side.
+
+    Returns ``(owner of each part, part starts, part ends)``.
+    """
+    k = np.maximum(np.ceil(np.abs(b - a).max(axis=1) / SEGMENT_PIECE), 1).astype(np.int64)
+    kk = np.repeat(k, k)
+    j = np.arange(len(kk)) - np.repeat(np.cumsum(k) - k, k)  # part 0..k-1 of its segment
+    ra, rd = np.repeat(a, k, axis=0), np.repeat(b - a, k, axis=0)
+    # Both ends from the same fractions, so neighbouring parts share an end exactly.
+    pa = ra + (j / kk)[:, None] * rd
+    pb = np.where((j + 1 == kk)[:, None], np.repeat(b, k, axis=0),
+                  ra + ((j + 1) / kk)[:, None] * rd)
+    return np.repeat(owner, k), pa, pb
 
 
 def _box_test(table, result, owner, a, b):
