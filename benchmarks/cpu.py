@@ -9,7 +9,8 @@ sampled twice a second; its share is CPU seconds over wall seconds (100 % = one 
   end of the drive (the record's drive time, sim seconds, which at a real-time factor of
   1 are wall seconds; a sim that lags ends the window early, still inside the drive).
 - Idle: ``stack --serve`` (no goal), from ``--settle`` seconds after the roadmap is
-  published, for ``--idle`` seconds.
+  published, for ``--idle`` seconds; then again with every node but sim_node on wall
+  time (``use_sim_time`` false: no ``/clock``, as on a robot).
 - Floor (``--floor``): what one sim-time node costs doing nothing but take messages: a
   bare rclpy node (``use_sim_time``, one ``odom`` subscription, an empty callback) in its
   own process, spun by rclpy's SingleThreadedExecutor and by its experimental
@@ -40,6 +41,7 @@ NAVIGATION = ('map_node', 'planner_node', 'decision_node', 'controller_node')
 OTHERS = ('sim_node', 'navigator_node')
 BRINGUP = 'stack (monitor, log sink)'
 TARGET = {'driving': 10.0, 'idle': 2.0}  # [% of one core] the navigation nodes together
+PHASES = {'driving': 'driving', 'idle': 'idle', 'idle_wall': 'idle, no /clock'}
 REAL_TIME = ['-p', 'sim_node:max_real_time_factor:=1']
 SAMPLE_PERIOD = 0.5  # [s wall]
 CLOCK_TICK = os.sysconf('SC_CLK_TCK')  # [1/s] the unit of utime and stime
@@ -163,11 +165,17 @@ def measure_driving(map_path, start, goal, workdir, timeout=150.0) -> dict:
     return out
 
 
-def measure_idle(map_path, settle, idle) -> dict:
-    """CPU shares of the served stack with no goal, ``settle`` s after the roadmap."""
+def measure_idle(map_path, settle, idle, wall_clock=False) -> dict:
+    """CPU shares of the served stack with no goal, ``settle`` s after the roadmap.
+
+    ``wall_clock``: every node but sim_node on wall time, not listening to ``/clock``, as
+    on a robot (idle, nothing compares a stamp with the node's clock).
+    """
     listener = Listener()
+    wall = [a for n in NAVIGATION + ('navigator_node',)
+            for a in ('-p', f'{n}:use_sim_time:=false')] if wall_clock else []
     cmd = STACK + ['--serve', '--map', str(map_path),
-                   '--timeout', str(settle + idle + 120), *REAL_TIME]
+                   '--timeout', str(settle + idle + 120), *REAL_TIME, *wall]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     sampler = Sampler(proc.pid)
@@ -253,15 +261,14 @@ def with_sums(shares) -> dict:
 def table(results) -> str:
     """Markdown table: one row per node, driving and idle CPU % of one core per map."""
     maps = list(results['maps'])
-    lines = ['| node | ' + ' | '.join(f'{m} driving % | {m} idle %' for m in maps) + ' |',
-             '|---|' + '---|---|' * len(maps)]
+    cols = [(m, phase) for m in maps for phase in PHASES if phase in results['maps'][m]]
+    lines = ['| node | ' + ' | '.join(f'{m} {PHASES[phase]} %' for m, phase in cols) + ' |',
+             '|---|' + '---|' * len(cols)]
     for name in NAVIGATION + ('navigation nodes (4)',) + OTHERS + (BRINGUP, 'all processes'):
-        cells = [f"{results['maps'][m][phase][name]:.1f}"
-                 for m in maps for phase in ('driving', 'idle')]
+        cells = [f"{results['maps'][m][phase][name]:.1f}" for m, phase in cols]
         lines.append(f'| {name} | ' + ' | '.join(cells) + ' |')
     lines.append('| window [s wall] | ' + ' | '.join(
-        f"{results['maps'][m][phase]['window_s']:.1f}"
-        for m in maps for phase in ('driving', 'idle')) + ' |')
+        f"{results['maps'][m][phase]['window_s']:.1f}" for m, phase in cols) + ' |')
     if 'floor' in results:
         lines += ['', '| one bare sim-time node (clock + odom, empty callback) '
                   '| CPU % of one core |', '|---|---|']
@@ -320,6 +327,9 @@ def main():
         results['maps'][name] = {'start': start.tolist(), 'goal': goal.tolist(),
                                  'driving': with_sums(driving),
                                  'idle': with_sums(measure_idle(path, args.settle, idle))}
+        print(f'{name}: idle, the nodes on wall time', file=sys.stderr)
+        results['maps'][name]['idle_wall'] = with_sums(
+            measure_idle(path, args.settle, idle, wall_clock=True))
     print(table(results))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=1))

@@ -123,8 +123,9 @@
     physics_rate: 100.0      # [Hz sim]
     odom_rate: 20.0          # [Hz sim] every node reads odometry: 50 Hz cost twice the CPU
     scan_rate: 10.0          # [Hz sim]
-    clock_rate: 20.0         # [Hz sim] every use_sim_time node handles each clock message
-                             # (~1 ms of rclpy each); 20 Hz still ticks the 10 Hz controller
+    clock_rate: 10.0         # [Hz sim] every use_sim_time node handles each clock message
+                             # (~1 ms of rclpy each); 10 Hz ticks the 10 Hz controller, as
+                             # gazebo_ros_init's default publish_rate does
     cmd_timeout: 0.5         # [s sim] no cmd_vel for this long: the robot stops
     max_command_age: 0.25    # [s sim] a moving robot waits for a cmd_vel this fresh (lockstep
                              # with the 10 Hz controller however busy the machine is)

@@ -139,7 +139,8 @@ def test_straight_route_arrives_and_stops(ros, executor, controller):
     ctrl = make_controller(executor, controller_type=controller)
     assert ctrl.active == controller
     probe = Probe(executor)
-    assert spin_until(executor, lambda: probe.odom and probe.poses and ctrl._scan is not None)
+    assert spin_until(executor, lambda: probe.odom and probe.poses
+                      and ctrl.count_publishers('scan') > 0)
     probe.send_route([START[:2], GOAL])
     tol = ctrl.params['goal_tolerance']
     assert spin_until(executor, lambda: ctrl.local.arrived, timeout=30.0), probe.pose()
@@ -154,13 +155,19 @@ def test_straight_route_arrives_and_stops(ros, executor, controller):
     assert len(probe.cmds) - n_cmds <= 1 and len(zeros_after) == 1, 'one zero, then silence'
     assert sim.world.collisions == 0
     assert ctrl.last_step_s > 0.0
+    # Arrived, the node idles: no control steps, no watchdog, readings left queued.
+    assert ctrl._timer.is_canceled() and ctrl._watchdog.is_canceled()
+    probe.send_route([GOAL, (GOAL[0] - 0.3, GOAL[1])])
+    assert spin_until(executor, lambda: not ctrl._timer.is_canceled()
+                      and len(probe.cmds) > n_cmds + 1 and probe.cmds[-1].linear.x != 0.0)
 
 
 def test_empty_route_stops_the_robot(ros, executor):
     make_sim(executor)
     ctrl = make_controller(executor)
     probe = Probe(executor)
-    assert spin_until(executor, lambda: probe.odom and probe.poses and ctrl._scan is not None)
+    assert spin_until(executor, lambda: probe.odom and probe.poses
+                      and ctrl.count_publishers('scan') > 0)
     probe.send_route([START[:2], GOAL])
     assert spin_until(executor, lambda: probe.odom and probe.odom[-1].twist.twist.linear.x
                       > 0.1, timeout=10.0)

@@ -123,7 +123,7 @@ class Harness:
 
     def robot_pose(self):
         """The planner's map-frame robot pose (x, y, yaw, stamp) or None."""
-        return self.planner.localization.pose()
+        return self.planner.robot_pose()
 
     def pose(self, x, y, yaw=0.0, frame='map', quaternion=None):
         msg = PoseStamped()
@@ -406,7 +406,9 @@ def test_non_finite_odom_and_initialpose_are_dropped_and_the_last_good_pose_kept
                 ((2.0, 2.0), (math.nan, 0.0, 0.0, 1.0)), ((2.0, 2.0), (0.0, 0.0, 0.0, 0.0))]
     for i, (xy, q) in enumerate(bad_odom):
         h.publish_odom(*xy, quaternion=q)
-        assert spin_until(executor, lambda: h.planner.dropped['odom'] == i + 1)
+        # Read when the pose is asked for (the planner polls odometry, nodes/polled.py).
+        assert spin_until(executor, lambda: h.robot_pose() is not None
+                          and h.planner.dropped['odom'] == i + 1)
         assert h.robot_pose()[:2] == pytest.approx((1.0, 1.0))
         goal = (4.0 + 0.1 * i, 1.5)
         h.send_goal(*goal)
@@ -817,9 +819,11 @@ def test_a_pose_in_a_foreign_frame_is_never_the_start(ros, executor):
     # drifted pose: both are dropped, and the plan still starts where the robot is.
     h.amcl_pub.publish(pose_message(PoseWithCovarianceStamped, 'odom', 3.0, 1.5, 0.0,
                                     h.stamp()))
-    assert spin_until(executor, lambda: h.planner.dropped['amcl_pose'] == 1)
+    assert spin_until(executor, lambda: h.robot_pose() is not None
+                      and h.planner.dropped['amcl_pose'] == 1)
     h.odom_pub.publish(pose_message(Odometry, 'map', 3.0, 1.5, 0.0, h.stamp()))
-    assert spin_until(executor, lambda: h.planner.dropped['odom'] == 1)
+    assert spin_until(executor, lambda: h.robot_pose() is not None
+                      and h.planner.dropped['odom'] == 1)
     texts = h.log.texts()
     assert any('dropped amcl_pose: foreign frame: "odom", expected "map"' in m for m in texts)
     assert any('dropped odom: foreign frame: "map", expected "odom"' in m for m in texts)

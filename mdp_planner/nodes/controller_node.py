@@ -35,7 +35,8 @@ from mdp_planner.nodes.conversions import msg_to_points
 from mdp_planner.nodes.lifecycle import ManagedNode
 from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
-from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
+from mdp_planner.nodes.polled import Gate
+from mdp_planner.nodes.qos import LATCHED, ODOM_QUEUE, RELIABLE, SENSOR
 from mdp_planner.nodes.spin import spin_node
 from mdp_planner.nodes.validation import DropLog, check_frame, check_laser_scan, check_path
 
@@ -117,12 +118,16 @@ class ControllerNode(ManagedNode):
         self._no_goal = False      # the latest plan was empty: routes wait for a new one
         self._held_route = None    # the route that came while _no_goal held
         self._stopped = True  # the last published command was zero (or none yet)
-        self.localization = MapPose(self, self.params, self.drops.drop)
+        # Odometry, scans and the pose topic queue; each control step takes them (three
+        # executor wakes fewer per step, and the same inputs the step would have used).
+        self._inputs = Gate(self, is_open=False)
+        self.localization = MapPose(self, self.params, self.drops.drop, gate=self._inputs)
         self.cmd_pub = self.create_lifecycle_publisher(Twist, 'cmd_vel', RELIABLE)
         self.create_subscription(Path, 'route', self.route_callback, LATCHED)
         self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
-        self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
-        self.create_subscription(LaserScan, 'scan', self.scan_callback, SENSOR)
+        self._readings = (
+            self._inputs.subscribe(Odometry, 'odom', self.odom_callback, ODOM_QUEUE),
+            self._inputs.subscribe(LaserScan, 'scan', self.scan_callback, SENSOR))
         self._timer = self._make_timer()
         # On sim time the control timer stops with the simulator's clock; this one does not.
         self._watchdog = self.create_timer(WATCHDOG_PERIOD, self.watchdog_callback,
@@ -142,8 +147,7 @@ class ControllerNode(ManagedNode):
     def activate(self):
         """Start the control and watchdog timers."""
         self._stopped = True
-        self._timer.reset()
-        self._watchdog.reset()
+        self._resume()
 
     def deactivate(self):
         """Stop the timers and the robot: one zero Twist."""
@@ -225,6 +229,8 @@ class ControllerNode(ManagedNode):
             self.get_logger().info(f'empty {source}: stopping')
             self._stop()
             return
+        if self.is_active and self._timer.is_canceled():
+            self._resume()
         self.get_logger().info(f'following a {source} of {len(points)} poses, '
                                f'{self.local.tracker.length:.2f} m')
 
@@ -310,6 +316,7 @@ class ControllerNode(ManagedNode):
         """Stop on silent odometry measured on the wall clock (sim time may have stopped)."""
         if self._stopped:
             return
+        self._inputs.poll()
         limit = max(self.params['odom_timeout'], WATCHDOG_MIN_SILENCE)
         if self._odom_wall is None or time.monotonic() - self._odom_wall > limit:
             self.get_logger().warning(f'no odometry for {limit:.1f} s of wall time: stopping')
@@ -331,10 +338,21 @@ class ControllerNode(ManagedNode):
             return
         self.last_step_s = time.perf_counter() - t0
 
+    def _resume(self):
+        """Restart the control timer, keeping only the readings that are still fresh."""
+        # Queued while nobody looked: a lidar or odometry dead since must not look alive.
+        self._inputs.poll(self._readings, max_age=self.params['odom_timeout'])
+        self._timer.reset()
+        self._watchdog.reset()
+
     def _control_step(self):
-        now = self._now()
         if self.local.tracker is None or self.local.arrived:
+            # Nothing to follow: idle (no steps, no readings taken) until a path comes.
+            self._timer.cancel()
+            self._watchdog.cancel()
             return self._stop()
+        self._inputs.poll()
+        now = self._now()
         if self._odom_time is None or now - self._odom_time > self.params['odom_timeout']:
             if not self._stopped:
                 self.get_logger().warning('no recent odometry: stopping')

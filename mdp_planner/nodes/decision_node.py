@@ -30,7 +30,8 @@ from mdp_planner.nodes.conversions import (edge_belief_markers, markers_to_graph
 from mdp_planner.nodes.lifecycle import ManagedNode
 from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
-from mdp_planner.nodes.qos import LATCHED, RELIABLE, SENSOR
+from mdp_planner.nodes.polled import Gate
+from mdp_planner.nodes.qos import LATCHED, ODOM_QUEUE, RELIABLE, SENSOR
 from mdp_planner.nodes.spin import spin_node
 from mdp_planner.nodes.validation import (DropLog, check_laser_scan, check_occupancy_grid,
                                           check_path, check_roadmap_markers)
@@ -38,6 +39,7 @@ from mdp_planner.nodes.validation import (DropLog, check_laser_scan, check_occup
 MAX_PENDING_SCANS = 50
 SCAN_POSE_WAIT = 0.5       # [s] a scan waits this long for odometry to reach its stamp
 WORKER_PERIOD = 0.5        # [s wall] the worker wakes at least this often (belief relaxation)
+SCAN_RETRY = 0.02          # [s wall] and this soon while a scan waits for its odometry
 MARKER_PERIOD = 1.0        # [s wall] edge_beliefs is published at most this often
 MARKER_TOLERANCE = 0.005   # edge_beliefs is not sent again for belief changes below this
 STATUS_PERIOD = 1.0        # [s wall] an unchanged decision_status is repeated this often
@@ -153,7 +155,10 @@ class DecisionNode(ManagedNode):
         self._marker_beliefs = None     # the beliefs edge_beliefs last showed
         self._marker_subscribers = 0
         self._last_status = -math.inf
-        self.localization = MapPose(self, self.params, self.drops.drop)
+        # Odometry and the pose topic queue; the worker takes them before each step.
+        self._pose_inputs = Gate(self, is_open=False)
+        self.localization = MapPose(self, self.params, self.drops.drop,
+                                    gate=self._pose_inputs)
         self.decider = Decider(DeciderSettings.from_dict(self.params.values))
         # Latched: a controller matched late (a busy machine, a restart) still gets the route
         # that is in force; decision_node sends one only when it changes.
@@ -165,8 +170,10 @@ class DecisionNode(ManagedNode):
                                  raw=True)
         self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
         self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
-        self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
-        self.create_subscription(LaserScan, 'scan', self.scan_callback, SENSOR)
+        self._pose_inputs.subscribe(Odometry, 'odom', self.odom_callback, ODOM_QUEUE)
+        # Scans matter only on the way to a goal: without a plan they do not wake the node.
+        self._scans = Gate(self, is_open=False)
+        self._scan_sub = self._scans.subscribe(LaserScan, 'scan', self.scan_callback, SENSOR)
         self._stop.clear()
         self._worker = threading.Thread(target=self._run, name='decision', daemon=True)
         self._worker.start()
@@ -216,6 +223,11 @@ class DecisionNode(ManagedNode):
         with self._lock:
             self._in_plan = msg_to_points(msg)
         self._wake.set()
+        if msg.poses and not self._scans.is_open:
+            self._scans.poll([self._scan_sub], max_age=0.0)  # from before the goal: stale
+            self._scans.open()
+        elif not msg.poses:
+            self._scans.close()
 
     def odom_callback(self, msg):
         reason = self.localization.odometry(msg)
@@ -226,14 +238,7 @@ class DecisionNode(ManagedNode):
         if pose is None:
             return  # no map-frame pose yet
         with self._lock:
-            first = self._in_pose is None
             self._in_pose = np.array(pose[:3])
-            waiting = bool(self._in_scans)
-        # odom comes at 50 Hz, scans at 10: a step per scan tracks the robot closely enough
-        # (2 cm at 0.22 m/s) at a fifth of the steps. Scans waiting for odometry to reach
-        # their stamp are stepped now.
-        if first or waiting:
-            self._wake.set()
 
     def scan_callback(self, msg):
         reason = check_laser_scan(msg)
@@ -276,7 +281,10 @@ class DecisionNode(ManagedNode):
     # ------------------------------------------------------------------ worker
     def _run(self):
         while not self._stop.is_set():
-            self._wake.wait(WORKER_PERIOD)
+            # A scan waiting for odometry to reach its stamp is tried again soon.
+            with self._lock:
+                waiting = bool(self._in_scans)
+            self._wake.wait(SCAN_RETRY if waiting else WORKER_PERIOD)
             self._wake.clear()
             if self._stop.is_set():
                 break
@@ -289,6 +297,8 @@ class DecisionNode(ManagedNode):
                                         throttle_duration_sec=5.0)
 
     def _step(self):
+        if self._scans.is_open:  # on the way to a goal (else it queues, 5 s of it)
+            self._pose_inputs.poll()
         with self._lock:
             roadmap, self._in_roadmap = self._in_roadmap, None
             grid_msg, self._in_grid = self._in_grid, None

@@ -102,10 +102,11 @@ class MapPose:
     ``params`` is the node's ParameterSet (``frame_id`` names the map frame); ``drop(topic,
     reason)`` reports a rejected message (default: a DropLog of its own). Feed every odometry
     message to :meth:`odometry`; ask :meth:`pose` whenever the pose is needed. Thread-safe:
-    a node's worker thread may ask while its executor feeds.
+    a node's worker thread may ask while its executor feeds. With ``gate`` (a
+    :class:`~mdp_planner.nodes.polled.Gate`) the pose topic is subscribed through it.
     """
 
-    def __init__(self, node, params, drop=None):
+    def __init__(self, node, params, drop=None, gate=None):
         self._node = node
         self._params = params
         self._drop = drop or DropLog(node.get_logger()).drop
@@ -125,8 +126,8 @@ class MapPose:
             what = f'TF {params["frame_id"]} -> {params["base_frame_id"]}'
         else:
             self.topic = params['pose_topic']
-            node.create_subscription(PoseWithCovarianceStamped, self.topic,
-                                     self.pose_callback, LATCHED)
+            subscribe = node.create_subscription if gate is None else gate.subscribe
+            subscribe(PoseWithCovarianceStamped, self.topic, self.pose_callback, LATCHED)
             what = f'"{self.topic}" moved on by odometry'
         node.get_logger().info(f'map-frame pose from {what}')
 

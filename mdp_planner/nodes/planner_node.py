@@ -46,7 +46,8 @@ from mdp_planner.nodes.conversions import (markers_to_graph, msg_to_grid, path_t
 from mdp_planner.nodes.lifecycle import ManagedNode
 from mdp_planner.nodes.localization import MapPose
 from mdp_planner.nodes.parameters import Param, ParameterSet
-from mdp_planner.nodes.qos import LATCHED, RELIABLE
+from mdp_planner.nodes.polled import Gate
+from mdp_planner.nodes.qos import LATCHED, ODOM_QUEUE, RELIABLE
 from mdp_planner.nodes.spin import spin_node
 from mdp_planner.nodes.validation import (DropLog, check_frame, check_occupancy_grid,
                                           check_pose_stamped,
@@ -259,7 +260,10 @@ class PlannerNode(ManagedNode):
         self._keepout_seen = False  # a keepout_mask message (a mask or an empty grid) came
         self._keepout_deadline = None  # [s wall] goals wait for the keepout mask until then
         self.last_plan = None       # the core Plan behind the last publication
-        self.localization = MapPose(self, self.params, self._drop)
+        # Odometry and the pose topic wake the executor only until the first pose; then
+        # they queue, and each plan reads them (at 20 Hz they cost more than the plans).
+        self._pose_inputs = Gate(self)
+        self.localization = MapPose(self, self.params, self._drop, gate=self._pose_inputs)
         # The worker triggers this after answering a request: it wakes the executor, which
         # then resumes the service coroutine awaiting the answer. Both in a reentrant group:
         # in the default (mutually exclusive) one a waiting coroutine would hold back every
@@ -274,7 +278,7 @@ class PlannerNode(ManagedNode):
                                  raw=True)
         self._keepout_topic = self.create_subscription(
             OccupancyGridMsg, 'keepout_mask', self.keepout_callback, LATCHED).topic_name
-        self.create_subscription(Odometry, 'odom', self.odom_callback, RELIABLE)
+        self._pose_inputs.subscribe(Odometry, 'odom', self.odom_callback, ODOM_QUEUE)
         self.create_subscription(PoseWithCovarianceStamped, 'initialpose',
                                  self.initialpose_callback, RELIABLE)
         self.create_subscription(PoseStamped, 'goal_pose', self.goal_callback, RELIABLE)
@@ -357,7 +361,14 @@ class PlannerNode(ManagedNode):
             return
         if not self._pose_seen and self.localization.pose() is not None:
             self._pose_seen = True
+            self._pose_inputs.close()
             self._post(_replan=True)  # a goal or a request held for the robot's pose
+
+    def robot_pose(self):
+        """The robot's latest map-frame pose (Pose2D) or None, from what has queued."""
+        if not self._pose_inputs.is_open:
+            self._pose_inputs.poll()
+        return self.localization.pose()
 
     def initialpose_callback(self, msg):
         """Remember an RViz initial pose as the start (used while no robot pose is known)."""
@@ -582,7 +593,7 @@ class PlannerNode(ManagedNode):
         """
         if self.planner.grid is None:
             return min(request.deadline, request.received + self.params['map_wait'])
-        if (request.start is None and self.localization.pose() is None
+        if (request.start is None and self.robot_pose() is None
                 and self._initial is None):
             return min(request.deadline, self._started + START_GRACE)
         return -math.inf
@@ -662,7 +673,7 @@ class PlannerNode(ManagedNode):
         return PlanSettings(**{k: v for k, v in self.params.values.items() if k in SETTINGS})
 
     def _start(self):
-        pose = self.localization.pose()
+        pose = self.robot_pose()
         if pose is not None:
             return tuple(pose[:3])
         if self._initial is not None:
@@ -725,7 +736,7 @@ class PlannerNode(ManagedNode):
             self._goal_waiting = True
             return
         wait = START_GRACE - (time.monotonic() - self._started)
-        if self.localization.pose() is None and self._initial is None and wait > 0.0:
+        if self.robot_pose() is None and self._initial is None and wait > 0.0:
             log.info('goal received before the robot pose: waiting for it')
             self._wait(wait)
             return

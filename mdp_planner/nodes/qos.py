@@ -19,5 +19,14 @@ RELIABLE = QoSProfile(
     durability=DurabilityPolicy.VOLATILE,
 )
 
+#: odom where it is polled (nodes/polled.py): it queues while the node does other
+#: things, and a map-frame fix is matched against the odometry around its stamp.
+ODOM_QUEUE = QoSProfile(
+    depth=100,
+    history=HistoryPolicy.KEEP_LAST,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
 #: scan: best effort, as sensor drivers publish it.
 SENSOR = qos_profile_sensor_data
