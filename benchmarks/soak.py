@@ -26,7 +26,6 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import fields
 
 import numpy as np
 from tqdm import tqdm
@@ -211,8 +210,7 @@ def core_planning(grid, start, goals) -> dict:
     with the interpreter to itself.
     """
     values = package_paths.shipped_parameters('planner_node')
-    settings = PlanSettings(**{f.name: values[f.name] for f in fields(PlanSettings)
-                               if f.name in values})
+    settings = PlanSettings.from_dict(values)
     planner = GlobalPlanner()
     planner.set_map(grid)
     planner.set_roadmap(build_roadmap(

@@ -26,6 +26,7 @@ from mdp_planner.core.polyline import (distance_to_polyline, nearest_segment,
 from mdp_planner.core.qlearning import BatchQLearning
 from mdp_planner.core.roadmap import Roadmap
 from mdp_planner.core.route_mdp import RouteChooser, RouteEnv, RouteMDP
+from mdp_planner.core.settings import known_fields
 
 SOLVERS = ('value_iteration', 'policy_iteration', 'q_learning')
 PRIORS = ('constant', 'logistic')
@@ -84,8 +85,7 @@ class DeciderSettings:
     @classmethod
     def from_dict(cls, values: dict) -> 'DeciderSettings':
         """Settings from a parameter dict; names that are not settings are ignored."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in values.items() if k in names})
+        return cls(**known_fields(cls, values))
 
 
 class Scan(NamedTuple):

@@ -22,6 +22,7 @@ from mdp_planner.core.graph import Graph, attach
 from mdp_planner.core.grid_graph import GridGraph, grid_graph
 from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.core.search import ALGORITHMS, shortest_path
+from mdp_planner.core.settings import known_fields
 
 GRAPHS = ('roadmap', 'grid')
 # Plan.code: why a plan failed, named after Nav2's ComputePathToPose error codes (lower
@@ -79,6 +80,11 @@ class PlanSettings:
     pso_c1: float = 1.49618
     pso_c2: float = 1.49618
     seed: int = 0
+
+    @classmethod
+    def from_dict(cls, values: dict) -> 'PlanSettings':
+        """Settings from a parameter dict; names that are not settings are ignored."""
+        return cls(**known_fields(cls, values))
 
 
 @dataclass

@@ -7,7 +7,6 @@ the path (the map frame in the stack), scans in the robot frame (x forward, y le
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Optional
@@ -17,6 +16,7 @@ import numpy as np
 from mdp_planner.core import robot
 from mdp_planner.core.observation import ObservationConfig, action_to_command, build_observation
 from mdp_planner.core.pure_pursuit import PathTracker, PurePursuit, to_robot_frame
+from mdp_planner.core.settings import known_fields
 
 TRAVEL_CONE = math.radians(35.0)  # [rad] half-angle of the "direction of travel" for safety
 BODY_MARGIN = 0.02           # [m] beyond the footprint: a reading this close is a contact
@@ -44,8 +44,7 @@ class ControlSettings:
     @classmethod
     def from_dict(cls, values: dict) -> 'ControlSettings':
         """Settings from a parameter dict; names that are not settings are ignored."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: float(v) for k, v in values.items() if k in names})
+        return cls(**{k: float(v) for k, v in known_fields(cls, values).items()})
 
 
 class ScanLayout:

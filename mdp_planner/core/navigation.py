@@ -20,6 +20,7 @@ import numpy as np
 from mdp_planner.core import robot
 from mdp_planner.core.polyline import as_points
 from mdp_planner.core.pure_pursuit import PathTracker
+from mdp_planner.core.settings import known_fields
 
 # Jazzy's NavigateToPose result defines only NONE; bt_navigator answers with the error code
 # of the server that failed: ComputePathToPose (2xx) or FollowPath (1xx).
@@ -76,7 +77,7 @@ class NavigatorSettings:
     @classmethod
     def from_dict(cls, values: dict) -> 'NavigatorSettings':
         """Settings from a parameter dict (names not fields are ignored)."""
-        return cls(**{k: v for k, v in values.items() if k in cls.__dataclass_fields__})
+        return cls(**known_fields(cls, values))
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 
 from mdp_planner.core import robot
+from mdp_planner.core.settings import known_fields
 
 EXTRA = 5  # observation entries after the sectors
 INVALID_BELOW = 1e-3  # [m] a reading this far under range_min is a driver's "no echo"
@@ -62,8 +63,7 @@ class ObservationConfig:
         """
         if values is not None and not isinstance(values, Mapping):
             raise ValueError(f'observation settings must be a mapping, got {values!r:.50}')
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in (values or {}).items() if k in names})
+        return cls(**known_fields(cls, values or {}))
 
     def binner(self, angles: Sequence[float], range_min: float = 0.0) -> 'SectorBinner':
         """A :class:`SectorBinner` for beams at ``angles`` [rad, robot frame]."""

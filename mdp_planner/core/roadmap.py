@@ -22,6 +22,7 @@ from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
 from mdp_planner.core.occupancy import OccupancyGrid
+from mdp_planner.core.settings import known_fields
 
 logger = logging.getLogger(__name__)
 
@@ -259,8 +260,7 @@ class RoadmapSettings:
     @classmethod
     def from_dict(cls, values: dict) -> 'RoadmapSettings':
         """Settings from a parameter dict; names that are not settings are ignored."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in values.items() if k in names})
+        return cls(**known_fields(cls, values))
 
 
 def auto_samples(grid: OccupancyGrid, robot_radius: float, allow_unknown: bool) -> int:

@@ -17,7 +17,7 @@ import math
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from types import SimpleNamespace
 from typing import Optional
 
@@ -126,7 +126,6 @@ PARAMS = [
           check=_check_planner_ids),
     *localization.PARAMS,
 ]
-SETTINGS = {f.name for f in fields(PlanSettings)}
 
 
 def xy_yaw(pose):
@@ -670,7 +669,7 @@ class PlannerNode(ManagedNode):
         return None
 
     def _settings(self) -> PlanSettings:
-        return PlanSettings(**{k: v for k, v in self.params.values.items() if k in SETTINGS})
+        return PlanSettings.from_dict(self.params.values)
 
     def _start(self):
         pose = self.robot_pose()
