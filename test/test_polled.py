@@ -2,11 +2,13 @@
 
 Real rclpy nodes on one executor: a closed gate's callback never runs while spinning;
 ``poll`` runs it on every queued message, oldest first; ``max_age`` drops the stale ones;
-an opened gate's messages reach the callback from the executor again.
+an opened gate's messages reach the callback from the executor again. A ``LAZY_CLOCK``
+node's sim time moves when it asks ``now()``, and at each ``/clock`` once its gate opens.
 """
 
 import time
 
+from builtin_interfaces.msg import Time
 from std_msgs.msg import Int32
 
 from conftest import spin_until, wait_for_subscribers
@@ -80,3 +82,31 @@ def test_poll_after_the_subscription_is_destroyed_takes_nothing(ros, executor):
     publish(executor, pub, [1])
     gate._node.destroy_subscription(sub)
     assert gate.poll() == 0 and heard == []
+
+
+def test_a_lazy_clock_moves_when_asked_and_while_its_gate_is_open(ros, executor):
+    from rclpy.parameter import Parameter
+    from rosgraph_msgs.msg import Clock
+
+    from mdp_planner.nodes.lifecycle import ManagedNode
+
+    class Lazy(ManagedNode):
+        LAZY_CLOCK = True
+
+    node = Lazy('lazy_clock_node', parameter_overrides=[Parameter('use_sim_time', value=True)])
+    talker = ros.create_node('clock_talker')
+    executor.add_node(node)
+    executor.add_node(talker)
+    pub = talker.create_publisher(Clock, '/clock', 10)
+    assert wait_for_subscribers(executor, pub)
+
+    def tick(sec):
+        pub.publish(Clock(clock=Time(sec=sec)))
+        spin_until(executor, lambda: False, timeout=QUIET)
+
+    tick(5)
+    assert node.get_clock().now().nanoseconds == 0   # the executor left it queued
+    assert node.now().nanoseconds == 5 * 10**9        # read when asked
+    node.clock_gate.open()
+    tick(7)
+    assert node.get_clock().now().nanoseconds == 7 * 10**9  # open: a live clock

@@ -54,6 +54,8 @@ def _stamp_ns(msg) -> int:
 class ControllerNode(ManagedNode):
     """Local controller: route + odom + scan in, cmd_vel out at a fixed rate."""
 
+    LAZY_CLOCK = True  # sim time read when asked (ManagedNode.now)
+
     def __init__(self, **kwargs):
         super().__init__('controller_node', **kwargs)
         d = ControlSettings()
@@ -151,8 +153,7 @@ class ControllerNode(ManagedNode):
 
     def deactivate(self):
         """Stop the timers and the robot: one zero Twist."""
-        self._timer.cancel()
-        self._watchdog.cancel()
+        self._idle()
         self.cmd_pub.publish(Twist())
         self._stopped = True
 
@@ -215,7 +216,7 @@ class ControllerNode(ManagedNode):
 
     # ------------------------------------------------------------------ inputs
     def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
+        return self.now().nanoseconds * 1e-9
 
     def _set_path(self, msg: Path, source: str):
         # The robot steers on its map pose: a path in another frame cannot be followed.
@@ -342,14 +343,20 @@ class ControllerNode(ManagedNode):
         """Restart the control timer, keeping only the readings that are still fresh."""
         # Queued while nobody looked: a lidar or odometry dead since must not look alive.
         self._inputs.poll(self._readings, max_age=self.params['odom_timeout'])
+        self.clock_gate.open()  # the control timer runs on the node clock: sim time moves it
         self._timer.reset()
         self._watchdog.reset()
+
+    def _idle(self):
+        """Stop the timers; sim time is then read only when asked."""
+        self._timer.cancel()
+        self._watchdog.cancel()
+        self.clock_gate.close()
 
     def _control_step(self):
         if self.local.tracker is None or self.local.arrived:
             # Nothing to follow: idle (no steps, no readings taken) until a path comes.
-            self._timer.cancel()
-            self._watchdog.cancel()
+            self._idle()
             return self._stop()
         self._inputs.poll()
         now = self._now()

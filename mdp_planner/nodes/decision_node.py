@@ -128,6 +128,8 @@ def _parameters():
 class DecisionNode(ManagedNode):
     """Keep edge beliefs from scans and odometry; publish the best-expected-time route."""
 
+    LAZY_CLOCK = True  # sim time read when asked (ManagedNode.now)
+
     def __init__(self, **kwargs):
         super().__init__('decision_node', **kwargs)
         self._lock = threading.Lock()
@@ -317,7 +319,7 @@ class DecisionNode(ManagedNode):
                 reason = f'malformed map: {exc}'
             if reason is not None:
                 self.drops.drop('map', reason)
-        now = self.get_clock().now().nanoseconds * 1e-9
+        now = self.now().nanoseconds * 1e-9
         scans = self._placed_scans(scans, now)
         settings = DeciderSettings.from_dict(self.params.values) if changed else None
         decision = self.decider.step(now,
@@ -356,7 +358,7 @@ class DecisionNode(ManagedNode):
 
     def _publish_route(self, route):
         self.route_pub.publish(path_to_msg(route, self.params['frame_id'],
-                                           self.get_clock().now().to_msg()))
+                                           self.now().to_msg()))
 
     def _publish_beliefs(self, frame):
         """Send edge_beliefs when someone listens and it changed (or they are new).
@@ -379,7 +381,7 @@ class DecisionNode(ManagedNode):
         self._marker_beliefs = mean.copy()
         rm = self.decider.roadmap
         self.beliefs_pub.publish(edge_belief_markers(
-            rm.nodes, rm.edges, mean, frame, self.get_clock().now().to_msg()))
+            rm.nodes, rm.edges, mean, frame, self.now().to_msg()))
 
 
 def main(args=None):

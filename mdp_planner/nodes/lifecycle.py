@@ -27,8 +27,12 @@ from __future__ import annotations
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.lifecycle import LifecycleNode, LifecyclePublisher, TransitionCallbackReturn
+from rclpy.time import Time
+from rclpy.time_source import CLOCK_TOPIC
+from rosgraph_msgs.msg import Clock
 
 from mdp_planner.nodes.parameters import ParameterError
+from mdp_planner.nodes.polled import Gate
 
 SUCCESS = TransitionCallbackReturn.SUCCESS
 FAILURE = TransitionCallbackReturn.FAILURE
@@ -39,9 +43,18 @@ class ManagedNode(LifecycleNode):
 
     ``configured`` is true from a successful configure to cleanup, ``is_active`` while
     active; ``failure`` holds the exception of the last failed transition.
+
+    A node with ``LAZY_CLOCK`` reads sim time (``use_sim_time``) when it asks
+    :meth:`now`, not at each ``/clock`` message: rclpy's clock subscription goes into
+    :attr:`clock_gate`, closed, so an idle node is not woken 10 times a second to
+    move a clock nobody reads. A node with timers on sim time opens the gate while they
+    run (they fire only as the clock moves); ``get_clock().now()`` may lag meanwhile.
     """
 
+    LAZY_CLOCK = False
+
     def __init__(self, node_name: str, **kwargs):
+        self._clock_gate = None
         super().__init__(node_name, **kwargs)
         self.declare_parameter('autostart', True, ParameterDescriptor(
             description='Configure and activate at start-up; false: stay unconfigured until '
@@ -51,6 +64,27 @@ class ManagedNode(LifecycleNode):
         self.is_active = False
         self.failure = None
         self._before = {}  # the entities there before configure: cleanup keeps them
+
+    # ------------------------------------------------------------------ clock
+    @property
+    def clock_gate(self) -> Gate:
+        """The gate of the ``/clock`` subscription (closed with ``LAZY_CLOCK``)."""
+        if self._clock_gate is None:
+            self._clock_gate = Gate(self, is_open=not self.LAZY_CLOCK)
+        return self._clock_gate
+
+    def create_subscription(self, msg_type, topic, callback, qos_profile, **kwargs):
+        """``Node.create_subscription``; rclpy's TimeSource clock one goes to the gate."""
+        if topic == CLOCK_TOPIC and msg_type is Clock and 'callback_group' not in kwargs:
+            return self.clock_gate.subscribe(msg_type, topic, callback, qos_profile, **kwargs)
+        return super().create_subscription(msg_type, topic, callback, qos_profile, **kwargs)
+
+    def now(self) -> Time:
+        """The node clock's time, the latest ``/clock`` message taken first if it waits."""
+        gate = self._clock_gate
+        if gate is not None and not gate.is_open:
+            gate.poll()
+        return self.get_clock().now()
 
     # ------------------------------------------------------------------ hooks
     def configure(self):

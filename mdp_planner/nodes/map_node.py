@@ -107,6 +107,8 @@ class MapNode(ManagedNode):
     and starts the roadmap build; activate publishes the map, keepout mask and roadmap.
     """
 
+    LAZY_CLOCK = True  # sim time read when asked (ManagedNode.now)
+
     def __init__(self, **kwargs):
         super().__init__('map_node', **kwargs)
         self._lock = threading.Lock()
@@ -432,7 +434,7 @@ class MapNode(ManagedNode):
         if not self.is_active:
             return  # activate publishes what is served then
         frame = self.params['frame_id']
-        stamp = self.get_clock().now().to_msg()
+        stamp = self.now().to_msg()
         if 'map' in which and self.map_pub is not None:
             grid = self.grid
             self.map_msg = grid_to_msg(grid, frame, stamp)
@@ -574,7 +576,7 @@ class MapNode(ManagedNode):
             self.get_logger().error(f'roadmap build failed: {exc}')
             return
         msg = roadmap_to_markers(roadmap.nodes, roadmap.edges, values['frame_id'],
-                                 self.get_clock().now().to_msg())
+                                 self.now().to_msg())
         with self._lock:
             if generation != self._generation:
                 return  # a newer map or parameter set is already being built

@@ -225,6 +225,8 @@ class PlannerNode(ManagedNode):
     an empty plan: the way to stop a goal given on ``goal_pose``.
     """
 
+    LAZY_CLOCK = True  # sim time read when asked (ManagedNode.now)
+
     def __init__(self, **kwargs):
         super().__init__('planner_node', **kwargs)
         # Not self.get_logger() itself: resolved at each drop, so a replaced logger hears it.
@@ -770,7 +772,7 @@ class PlannerNode(ManagedNode):
 
     def _path(self, points, final_yaw=None) -> Path:
         return path_to_msg(np.asarray(points, dtype=np.float64).reshape(-1, 2),
-                           self.params['frame_id'], self.get_clock().now().to_msg(),
+                           self.params['frame_id'], self.now().to_msg(),
                            final_yaw=final_yaw)
 
     def _publish(self, points, final_yaw, plan=None, force=False) -> bool:
