@@ -299,7 +299,7 @@ class DecisionNode(ManagedNode):
                                         throttle_duration_sec=5.0)
 
     def _step(self):
-        if self._scans.is_open:  # on the way to a goal (else it queues, 5 s of it)
+        if self._scans.is_open:  # on the way to a goal (else the last 2 s queue)
             self._pose_inputs.poll()
         with self._lock:
             roadmap, self._in_roadmap = self._in_roadmap, None

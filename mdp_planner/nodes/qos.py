@@ -20,9 +20,10 @@ RELIABLE = QoSProfile(
 )
 
 #: odom where it is polled (nodes/polled.py): it queues while the node does other
-#: things, and a map-frame fix is matched against the odometry around its stamp.
+#: things, and a map-frame fix is matched against the odometry around its stamp. 2 s at
+#: 20 Hz: an older fix is used as it is; each queued message costs ~0.4 ms to take.
 ODOM_QUEUE = QoSProfile(
-    depth=100,
+    depth=40,
     history=HistoryPolicy.KEEP_LAST,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
