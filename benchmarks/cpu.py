@@ -15,7 +15,9 @@ sampled twice a second; its share is CPU seconds over wall seconds (100 % = one 
   bare rclpy node (``use_sim_time``, one ``odom`` subscription, an empty callback) in its
   own process, spun by rclpy's SingleThreadedExecutor and by its experimental
   EventsExecutor, while another process publishes ``/clock`` and ``odom`` at 20 and
-  50 Hz, as sim_node does.
+  50 Hz, as sim_node does; and the same node with odometry in a closed
+  :class:`~mdp_planner.nodes.polled.Gate` and on wall time (nothing wakes it: the
+  messages queue).
 
 Prints a table (node, driving %, idle % per map) and writes benchmarks/results/cpu.json
 (cpu_quick.json with --quick).
@@ -213,8 +215,12 @@ def floor_child(role: str, rate: float, executor: str = 'single') -> None:
             odom_pub.publish(Odometry())
             time.sleep(max(0.0, t0 + ns * 1e-9 - time.monotonic()))
     node = rclpy.create_node('cpu_floor_sub', parameter_overrides=[
-        Parameter('use_sim_time', value=True)])
-    node.create_subscription(Odometry, 'odom', lambda msg: None, 10)
+        Parameter('use_sim_time', value=executor != 'polled')])
+    if executor == 'polled':  # in a closed gate: the messages queue, nothing waits on them
+        from mdp_planner.nodes.polled import Gate
+        Gate(node, is_open=False).subscribe(Odometry, 'odom', lambda msg: None, 10)
+    else:
+        node.create_subscription(Odometry, 'odom', lambda msg: None, 10)
     if executor == 'events':
         from rclpy.experimental import EventsExecutor
         spinner = EventsExecutor()
@@ -232,7 +238,7 @@ def measure_floor(window: float = 10.0, settle: float = 4.0) -> dict:
     for rate in (20.0, 50.0):
         pub = subprocess.Popen(me + ['pub', str(rate)], start_new_session=True)
         try:
-            for executor in ('single', 'events'):
+            for executor in ('single', 'polled', 'events'):
                 sub = subprocess.Popen(me + ['sub', str(rate), executor],
                                        start_new_session=True)
                 try:
