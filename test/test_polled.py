@@ -74,6 +74,7 @@ def test_an_open_gate_runs_on_the_executor_and_can_close_and_reopen(ros, executo
     publish(executor, pub, [2])
     assert heard == [1]
     gate.open()
+    assert gate.poll() == 0                 # open: the message is the executor's to take
     assert spin_until(executor, lambda: heard == [1, 2])
 
 

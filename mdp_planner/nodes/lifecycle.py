@@ -81,9 +81,8 @@ class ManagedNode(LifecycleNode):
 
     def now(self) -> Time:
         """The node clock's time, the latest ``/clock`` message taken first if it waits."""
-        gate = self._clock_gate
-        if gate is not None and not gate.is_open:
-            gate.poll()
+        if self._clock_gate is not None:
+            self._clock_gate.poll()
         return self.get_clock().now()
 
     # ------------------------------------------------------------------ hooks

@@ -367,8 +367,7 @@ class PlannerNode(ManagedNode):
 
     def robot_pose(self):
         """The robot's latest map-frame pose (Pose2D) or None, from what has queued."""
-        if not self._pose_inputs.is_open:
-            self._pose_inputs.poll()
+        self._pose_inputs.poll()
         return self.localization.pose()
 
     def initialpose_callback(self, msg):

@@ -2,8 +2,8 @@
 
 Every message that wakes rclpy's executor costs a wait-set rebuild in Python: odometry at
 20 Hz in each navigation node was most of what an idle stack spent (``benchmarks/cpu.py
---floor``: 2-3 % of a core for a node that takes clock and odometry, 0.3 % for one that
-lets them queue). A closed :class:`Gate` keeps its subscriptions matched, and DDS keeps
+--floor``: 2.6 % of a core for a node that takes clock and odometry at 20 Hz, 0.6 % for
+one that lets them queue). A closed :class:`Gate` keeps its subscriptions matched, and DDS keeps
 their last ``depth`` messages, but the executor never waits on them; :meth:`Gate.poll`
 takes what has come and runs the callbacks on the calling thread, as rclcpp's
 ``Subscription::take`` does for a node that reads a topic at its own pace.
@@ -69,9 +69,11 @@ class Gate(CallbackGroup):
 
         ``subs``: those subscriptions (default: all of the gate's, in the order they were
         made). ``max_age`` [s wall]: a message received longer ago is taken and dropped
-        (a reading queued while nobody looked, say). Returns how many were passed on. Meant
-        for a closed gate: open, the executor may take some first.
+        (a reading queued while nobody looked, say). Returns how many were passed on. An
+        open gate takes nothing here: its messages are the executor's.
         """
+        if self.is_open:
+            return 0
         now = time.time_ns()
         passed = 0
         with self._lock:
