@@ -34,6 +34,8 @@
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-pybullet-pip</exec_depend>
+  <!-- edt (core/occupancy.distance_to_true, optional: scipy's EDT without it) has no
+       rosdep key either: pip install edt==3.1.2. -->
   <!-- torch (TD3 controller, core/td3.py) and gymnasium (sim/nav_env.py, core/route_mdp.py)
        have no rosdep key in ros/rosdistro's rosdep/python.yaml (python3-pytorch-pip is
        end-of-life there); install them with pip from requirements.txt

@@ -12,8 +12,10 @@ import yaml
 from conftest import DEFAULT_MAP, MAPS, REAL_MAPS
 from PIL import Image
 
+from mdp_planner.core import occupancy
 from mdp_planner.core.occupancy import (RESOLUTION_RANGE, MapLimits, MapLoadError,
-                                        OccupancyGrid)
+                                        OccupancyGrid, distance_to_true,
+                                        distance_to_true_reference)
 
 # Every map in config/maps, so that a map added there is checked without editing this file.
 SHARED_MAPS = sorted(p.stem for p in MAPS.glob('*.yaml'))
@@ -204,6 +206,41 @@ def test_inflation_radius_and_unknown():
     assert not allowed.is_free(allowed.cell_to_world([[0, 0]]))[0]
     with pytest.raises(ValueError):
         grid.inflate(-1.0)
+
+
+@pytest.mark.parametrize('name', SHARED_MAPS)
+def test_fast_distance_transform_equals_scipys_on_every_map(name):
+    blocked = OccupancyGrid.from_yaml(str(MAPS / f'{name}.yaml')).blocked()
+    got = distance_to_true(blocked)
+    assert got.dtype == np.float64
+    assert np.array_equal(got, distance_to_true_reference(blocked))
+
+
+def test_fast_distance_transform_equals_scipys_on_random_masks():
+    pytest.importorskip('edt')  # requirements.txt has it; a distro install may not
+    rng = np.random.default_rng(3)
+    for _ in range(60):
+        shape = tuple(rng.integers(1, 120, size=2))
+        mask = rng.random(shape) < rng.choice([0.001, 0.02, 0.3, 0.9])
+        mask[tuple(rng.integers(0, s) for s in shape)] = True
+        # Strided input too: the grid's masks are views at times.
+        for m in (mask, mask[:, ::-1], mask.T):
+            assert np.array_equal(distance_to_true(m), distance_to_true_reference(m))
+
+
+def test_distance_transform_without_edt_is_scipys(monkeypatch):
+    import builtins
+    real_import = builtins.__import__
+
+    def no_edt(name, *args, **kwargs):
+        if name == 'edt':
+            raise ImportError('no edt here')
+        return real_import(name, *args, **kwargs)
+    mask = np.zeros((30, 40), bool)
+    mask[3, 7] = mask[20, 33] = True
+    monkeypatch.setattr(builtins, '__import__', no_edt)
+    assert np.array_equal(occupancy.distance_to_true(mask),
+                          distance_to_true_reference(mask))
 
 
 def dense_segments_free(grid, p, q, step_cells=0.25):

@@ -84,6 +84,36 @@ def extent_error(shape, resolution: float) -> Optional[str]:
     return None
 
 
+def distance_to_true_reference(mask: np.ndarray) -> np.ndarray:
+    """Float64 (H, W): Euclidean distance [cells] from each cell to the nearest True cell.
+
+    The specification of :func:`distance_to_true`: scipy's exact EDT (Maurer et al. 2003).
+    """
+    # Imported here: scipy.ndimage costs ~0.3 s of start-up in every process that only
+    # converts grids (controller, navigator, the bringup).
+    from scipy import ndimage
+    return ndimage.distance_transform_edt(~mask)
+
+
+def distance_to_true(mask: np.ndarray) -> np.ndarray:
+    """:func:`distance_to_true_reference`, bit for bit, about 6x faster where ``edt`` is.
+
+    seung-lab's ``edt`` (Felzenszwalb & Huttenlocher 2012) gives squared distances in
+    float32: integers, so exact below 2**24, and their float64 square root is scipy's.
+    Every node that inflates a map pays this at start-up (0.17 s against 0.03 s on
+    warehouse). Grids whose diagonal could pass that bound, or a host without ``edt``
+    (a distro install), take scipy's.
+    """
+    try:
+        import edt
+    except ImportError:
+        return distance_to_true_reference(mask)
+    if mask.ndim != 2 or mask.shape[0] ** 2 + mask.shape[1] ** 2 >= 1 << 24 or not mask.any():
+        return distance_to_true_reference(mask)
+    squared = edt.edtsq(np.ascontiguousarray(~mask), black_border=False, parallel=1)
+    return np.sqrt(squared, dtype=np.float64)
+
+
 @dataclass
 class OccupancyGrid:
     """A 2-D occupancy grid in the map frame.
@@ -236,10 +266,7 @@ class OccupancyGrid:
             if not blocked.any():
                 dist = np.full(self.data.shape, np.inf)
             else:
-                # Imported here: scipy.ndimage costs ~0.3 s of start-up in every process that
-                # only converts grids (controller, navigator, the bringup).
-                from scipy import ndimage
-                dist = ndimage.distance_transform_edt(~blocked) * self.resolution
+                dist = distance_to_true(blocked) * self.resolution
             self._cache[key] = dist
         return self._cache[key]
 
