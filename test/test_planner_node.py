@@ -22,7 +22,7 @@ from mdp_planner.core.occupancy import OccupancyGrid
 from mdp_planner.core.roadmap import build_prm
 from mdp_planner.nodes.conversions import (grid_to_msg, msg_to_points, quaternion_to_yaw,
                                            roadmap_to_markers, yaw_to_quaternion)
-from mdp_planner.nodes.planner_node import KEEPOUT_WAIT, PlannerNode
+from mdp_planner.nodes.planner_node import KEEPOUT_WAIT, ROADMAP_WAIT, PlannerNode
 from mdp_planner.nodes.qos import LATCHED, RELIABLE
 
 RADIUS = 0.2
@@ -641,6 +641,38 @@ def test_a_keepout_publisher_that_never_sends_holds_goals_once(ros, executor):
     start = time.monotonic()
     assert h2.wait_plan(ends_at(2.0, 1.0), timeout=KEEPOUT_WAIT + 5.0) is not None
     assert time.monotonic() - start < KEEPOUT_WAIT
+
+
+def test_a_goal_before_the_roadmap_waits_for_it_not_for_the_grid(ros, executor):
+    # map_node publishes the map, then builds the roadmap: a goal in between is planned on
+    # the roadmap once it comes (the grid fallback costs seconds on a large map).
+    h = Harness(ros, executor, smoothing='shortcut')   # graph: roadmap, the default
+    grid = room_map()
+    h.publish_world(grid)                              # map and keepout, no roadmap yet
+    h.set_odom(1.0, 1.0)
+    h.send_goal(5.0, 1.0)
+    assert h.quiet_for(0.5)                            # held: a roadmap publisher exists
+    rm = build_prm(grid, 600, k=10, robot_radius=RADIUS, seed=1)
+    h.roadmap_pub.publish(roadmap_to_markers(rm.nodes, rm.edges, 'map', h.stamp()))
+    first = h.wait_plan(lambda p: True, timeout=5.0)
+    assert first is not None and ends_at(5.0, 1.0)(first)
+    assert h.planner.last_plan.graph == 'roadmap'
+    assert any('goal received before the roadmap' in m for m in h.log.texts())
+    # With the roadmap in, a request is answered at once.
+    start = time.monotonic()
+    answer = h.get_plan(h.pose(1.0, 1.0), h.pose(2.5, 1.0))
+    assert len(answer.poses) > 0 and time.monotonic() - start < 1.0
+
+
+def test_a_roadmap_publisher_that_never_sends_holds_a_goal_for_roadmap_wait(ros, executor):
+    h = Harness(ros, executor, smoothing='none')
+    h.publish_world(room_map())
+    h.set_odom(1.0, 1.0)
+    start = time.monotonic()
+    h.send_goal(2.5, 1.0)
+    assert h.wait_plan(ends_at(2.5, 1.0), timeout=ROADMAP_WAIT + 5.0) is not None
+    assert ROADMAP_WAIT - 0.2 < time.monotonic() - start
+    assert h.planner.last_plan.graph == 'grid'
 
 
 def test_keepout_mask_topic(ros, executor):

@@ -66,6 +66,10 @@ START_GRACE = 2.0  # [s wall] a goal waits this long after start-up for the firs
 # [s wall] a goal waits this long for the latched keepout mask of a publisher already there
 # (matched after map and roadmap: a plan without it may cross a keepout zone)
 KEEPOUT_WAIT = 2.0
+# [s wall] ... and for the roadmap (``graph: roadmap``): without it the first plan is on
+# the grid, 4.4 s on warehouse (building the grid graph), against 0.3-0.6 s for map_node
+# to build the roadmap after it published the map
+ROADMAP_WAIT = 3.0
 
 
 def _check_start(value):
@@ -259,7 +263,8 @@ class PlannerNode(ManagedNode):
         self._last_key = None       # what was last published, to skip identical replans
         self._grace = None          # the one timer that replans when a wait is over
         self._keepout_seen = False  # a keepout_mask message (a mask or an empty grid) came
-        self._keepout_deadline = None  # [s wall] goals wait for the keepout mask until then
+        self._roadmap_seen = False  # a roadmap message came (good or not)
+        self._latched_deadlines = {}  # input -> [s wall] goals wait for it until then
         self.last_plan = None       # the core Plan behind the last publication
         # Odometry and the pose topic wake the executor only until the first pose; then
         # they queue, and each plan reads them (at 20 Hz they cost more than the plans).
@@ -274,9 +279,10 @@ class PlannerNode(ManagedNode):
                                                      callback_group=self._requests_group)
         self.plan_pub = self.create_lifecycle_publisher(Path, 'plan', LATCHED)
         self.create_subscription(OccupancyGridMsg, 'map', self.map_callback, LATCHED)
-        # Raw: read in the worker by cdr (rclpy's deserializer takes ~0.2 s on warehouse).
-        self.create_subscription(MarkerArray, 'roadmap', self.roadmap_callback, LATCHED,
-                                 raw=True)
+        # roadmap raw: read in the worker by cdr (rclpy's deserializer takes ~0.2 s on
+        # warehouse).
+        self._roadmap_topic = self.create_subscription(
+            MarkerArray, 'roadmap', self.roadmap_callback, LATCHED, raw=True).topic_name
         self._keepout_topic = self.create_subscription(
             OccupancyGridMsg, 'keepout_mask', self.keepout_callback, LATCHED).topic_name
         self._pose_inputs.subscribe(Odometry, 'odom', self.odom_callback, ODOM_QUEUE)
@@ -586,17 +592,22 @@ class PlannerNode(ManagedNode):
             future.set_result('planner_node is shutting down')
 
     def _hold_until(self, request: PlanRequest) -> float:
-        """[s wall] Until when ``request`` waits: for a map, or for the robot's pose.
+        """[s wall] Until when ``request`` waits: for a map, the robot's pose, the roadmap.
 
         A request from the robot's pose (``start`` None) made in the first START_GRACE
-        after start-up waits for that pose, as a goal does. -inf: answer it now.
+        after start-up waits for that pose, and any request for the latched inputs a goal
+        waits for (:meth:`_awaited_inputs`), as a goal does. -inf: answer it now.
         """
         if self.planner.grid is None:
             return min(request.deadline, request.received + self.params['map_wait'])
+        until = -math.inf
         if (request.start is None and self.robot_pose() is None
                 and self._initial is None):
-            return min(request.deadline, self._started + START_GRACE)
-        return -math.inf
+            until = self._started + START_GRACE
+        wait = self._latched_wait(request.received, request.source)
+        if wait > 0.0:
+            until = max(until, time.monotonic() + wait)
+        return min(request.deadline, until) if until > -math.inf else until
 
     def _held_due(self) -> float:
         """[s] Until the first held request must be answered (inf when none is held)."""
@@ -644,6 +655,7 @@ class PlannerNode(ManagedNode):
                     self.planner.set_keepout(mask)
                     log.info('keepout mask received')
         if 'roadmap' in inbox:
+            self._roadmap_seen = True
             msg = roadmap_from_cdr(inbox['roadmap'])
             error = check_roadmap_markers(msg, frame)
             if not error:
@@ -740,14 +752,10 @@ class PlannerNode(ManagedNode):
             log.info('goal received before the robot pose: waiting for it')
             self._wait(wait)
             return
-        if not self._keepout_seen and self.count_publishers(self._keepout_topic) > 0:
-            if self._keepout_deadline is None:  # once: a publisher that never sends costs 2 s
-                self._keepout_deadline = goal.received + KEEPOUT_WAIT
-                log.info('goal received before the keepout mask: waiting for it')
-            wait = self._keepout_deadline - time.monotonic()
-            if wait > 0.0:
-                self._wait(wait)
-                return
+        wait = self._latched_wait(goal.received)
+        if wait > 0.0:
+            self._wait(wait)
+            return
         plan, start, settings, elapsed = self._compute(PlanRequest(goal.xy_yaw))
         gx, gy, gyaw = goal.xy_yaw
         if not plan.ok:
@@ -759,6 +767,32 @@ class PlannerNode(ManagedNode):
             log.info(f'plan: {len(plan.points)} poses, {plan.length:.2f} m on the {plan.graph} '
                      f'({settings.algorithm}, smoothing {settings.smoothing}) in '
                      f'{elapsed * 1e3:.1f} ms')
+
+    def _awaited_inputs(self):
+        """(name, topic, wait [s]) of the latched inputs a plan should not go without.
+
+        The keepout mask, and the roadmap where ``graph`` is roadmap, while a publisher of
+        it is there but nothing has come from it: in a stack of processes the planner can
+        match map_node's map before its other topics.
+        """
+        if not self._keepout_seen and self.count_publishers(self._keepout_topic) > 0:
+            yield 'keepout mask', KEEPOUT_WAIT
+        if (self.params['graph'] == 'roadmap' and not self._roadmap_seen
+                and self.count_publishers(self._roadmap_topic) > 0):
+            yield 'roadmap', ROADMAP_WAIT
+
+    def _latched_wait(self, received: float, what: str = 'goal') -> float:
+        """[s] How much longer a goal (or request) received at ``received`` [s wall] waits.
+
+        Each input is waited for once: a publisher that never sends costs one wait.
+        """
+        wait = -math.inf
+        for name, limit in self._awaited_inputs():
+            if name not in self._latched_deadlines:
+                self._latched_deadlines[name] = received + limit
+                self.get_logger().info(f'{what} received before the {name}: waiting for it')
+            wait = max(wait, self._latched_deadlines[name] - time.monotonic())
+        return wait
 
     def _wait(self, seconds: float):
         """Hold the current goal; replan when something arrives or ``seconds`` [s] pass."""
