@@ -32,14 +32,16 @@ from mdp_planner.tools.record import RunRecord, format_table
 from mdp_planner.tools.topics import TAP_NAME
 
 #: node name -> (module, class); each module also has main() for its own process.
+#: In start-up order: what the first plan needs first (map, planner, the robot's pose),
+#: the controller, which loads its model for a second or more, last.
 NODES = {
     'map_node': ('mdp_planner.nodes.map_node', 'MapNode'),
-    'sim_node': ('mdp_planner.nodes.sim_node', 'SimNode'),
     'planner_node': ('mdp_planner.nodes.planner_node', 'PlannerNode'),
+    'sim_node': ('mdp_planner.nodes.sim_node', 'SimNode'),
     'decision_node': ('mdp_planner.nodes.decision_node', 'DecisionNode'),
-    'controller_node': ('mdp_planner.nodes.controller_node', 'ControllerNode'),
     # Serves navigate_to_pose; without nav2_msgs it logs why and idles.
     'navigator_node': ('mdp_planner.nodes.navigator_node', 'NavigatorNode'),
+    'controller_node': ('mdp_planner.nodes.controller_node', 'ControllerNode'),
 }
 
 DEFAULT_GOAL = (1.9, 0.5, 0.0)   # [m, m, rad] on the embedded TurtleBot3 sandbox map
@@ -240,16 +242,18 @@ def start_processes(args, overrides) -> dict:
         for name in args.nodes}
 
 
-def make_nodes(names, overrides) -> list:
-    """Construct the nodes ``names`` in this process with their overrides."""
+def make_nodes(names, overrides):
+    """Construct the nodes ``names`` in this process with their overrides, one at a time.
+
+    A generator: the caller spins each node as soon as it is built, so the planner has
+    the map while the controller still loads its model.
+    """
     from rclpy.parameter import Parameter
-    nodes = []
     for name in names:
         module, cls = NODES[name]
         node_cls = getattr(importlib.import_module(module), cls)
         params = [Parameter(k, value=v) for k, v in overrides[name].items()]
-        nodes.append(node_cls(parameter_overrides=params))
-    return nodes
+        yield node_cls(parameter_overrides=params)
 
 
 def start_tap(args, record):
@@ -305,6 +309,8 @@ def run(args):
     from rclpy.signals import SignalHandlerOptions
 
     from mdp_planner.bringup.monitor import StackMonitor
+    from mdp_planner.core.occupancy import MapLoadError
+    from mdp_planner.nodes.parameters import ParameterError
     from mdp_planner.nodes.spin import IsolatedExecutors
 
     record = RunRecord(map=map_path, start=list(args.start), goal=list(args.goal),
@@ -322,7 +328,7 @@ def run(args):
                signal_handler_options=SignalHandlerOptions.NO)
     # Verbose runs print every line through rcutils already; the sink then only files them.
     log_sink = LogSink(args.log_path, terminal_level=1000 if args.verbose else 30)
-    nodes = [log_sink] + ([] if args.processes else make_nodes(args.nodes, overrides))
+    nodes = [log_sink]
     monitor = None
     if not args.serve:
         monitor = StackMonitor(record, blockers=args.blocker, demo_blocker=args.demo_blocker,
@@ -336,7 +342,14 @@ def run(args):
     last_print = 0.0
     failure = ''
     try:
-        while time.monotonic() - wall0 < args.timeout and not (monitor and monitor.done.is_set()):
+        try:
+            for node in ([] if args.processes else make_nodes(args.nodes, overrides)):
+                executors.add(node)
+        except (MapLoadError, ParameterError) as exc:
+            failure = f'a node could not start: {exc}'
+            record.events.append(failure)
+        while (not failure and time.monotonic() - wall0 < args.timeout
+               and not (monitor and monitor.done.is_set())):
             if monitor:
                 monitor.done.wait(0.05)
             else:

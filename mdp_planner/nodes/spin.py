@@ -53,17 +53,24 @@ class IsolatedExecutors:
     callback (a plan, a value iteration) delays only its own node.
     """
 
-    def __init__(self, nodes):
+    def __init__(self, nodes=()):
         self._stop = threading.Event()
+        self._started = False
         self._spinners = []
         for node in nodes:
-            executor = SingleThreadedExecutor()
-            executor.add_node(node)
-            # Wakes a waiting executor at shutdown without waiting out its timeout.
-            wake = node.create_guard_condition(lambda: None)
-            thread = threading.Thread(target=self._spin, args=(executor,),
-                                      name=f'spin-{node.get_name()}', daemon=True)
-            self._spinners.append((node, executor, thread, wake))
+            self.add(node)
+
+    def add(self, node):
+        """Spin ``node`` too: at once once started (a node built after the others are up)."""
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        # Wakes a waiting executor at shutdown without waiting out its timeout.
+        wake = node.create_guard_condition(lambda: None)
+        thread = threading.Thread(target=self._spin, args=(executor,),
+                                  name=f'spin-{node.get_name()}', daemon=True)
+        self._spinners.append((node, executor, thread, wake))
+        if self._started:
+            thread.start()
 
     def _spin(self, executor):
         # Not executor.spin(): rclpy's Executor.shutdown destroys its guard condition
@@ -78,6 +85,7 @@ class IsolatedExecutors:
 
     def start(self):
         """Start spinning every node."""
+        self._started = True
         for _, _, thread, _ in self._spinners:
             thread.start()
 
@@ -87,7 +95,8 @@ class IsolatedExecutors:
         for _, _, _, wake in self._spinners:
             wake.trigger()
         for node, executor, thread, _ in self._spinners:
-            thread.join(timeout=timeout)
+            if thread.is_alive():
+                thread.join(timeout=timeout)
             executor.shutdown(timeout_sec=0)
             executor.remove_node(node)
             node.destroy_node()
