@@ -20,6 +20,7 @@ Prints a table and writes benchmarks/results/stack.json (stack_quick.json with -
 import argparse
 import itertools
 import json
+import math
 import os
 import subprocess
 import sys
@@ -121,28 +122,46 @@ def footprint(map_path, processes, settle=25.0):
     return peak
 
 
-def startup_to_first_plan(map_path, start, goal, processes=True):
+def startup_to_first_plan(map_path, start, goal, processes=True, user_goal=True):
     """Wall seconds from launching the stack to the first non-empty ``plan``.
 
-    ``processes``: a process per node (the default), else ``--one-process``.
+    ``user_goal``: the stack serves (``--serve``) and this process sends ``goal`` on
+    ``goal_pose`` as soon as planner_node subscribes to it, as a user's RViz or mission
+    node would (planner_node holds a goal until it has the map, the robot's pose and the
+    roadmap). Else the stack drives to ``goal`` and the plan answers its monitor's goal,
+    which goes out once every node is up (the controller's model loaded, see
+    ``StackMonitor``). ``processes``: a process per node (the default), else
+    ``--one-process``.
     """
     import rclpy
+    from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import Path as PathMsg
 
-    from mdp_planner.nodes.qos import LATCHED
+    from mdp_planner.nodes.conversions import yaw_to_quaternion
+    from mdp_planner.nodes.qos import LATCHED, RELIABLE
     rclpy.init()
     node = rclpy.create_node('bench_listener')
     got = []
     node.create_subscription(PathMsg, 'plan', lambda m: got.append(len(m.poses)), LATCHED)
+    goal_pub = node.create_publisher(PoseStamped, 'goal_pose', RELIABLE)
+    cmd = STACK + ['--map', str(map_path), '--start', *map(str, start), '--timeout', '60']
+    cmd += ['--serve'] if user_goal else ['--goal', *map(str, goal)]
     t0 = time.monotonic()
-    proc = subprocess.Popen(STACK + ['--map', str(map_path), '--start', *map(str, start),
-                                     '--goal', *map(str, goal), '--timeout', '60']
-                            + ([] if processes else ['--one-process']),
+    proc = subprocess.Popen(cmd + ([] if processes else ['--one-process']),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
-    latency = float('nan')
+    latency, sent = float('nan'), -math.inf if user_goal else math.inf
+    msg = PoseStamped()
+    msg.header.frame_id = 'map'
+    msg.pose.position.x, msg.pose.position.y = float(goal[0]), float(goal[1])
+    msg.pose.orientation = yaw_to_quaternion(float(goal[2]))
     while time.monotonic() - t0 < 60:
-        rclpy.spin_once(node, timeout_sec=0.02)
+        rclpy.spin_once(node, timeout_sec=0.01)
+        # Again each second until a plan comes: matched here, planner_node may not have
+        # matched this publisher yet, and a volatile reader drops what came before that.
+        if time.monotonic() - sent > 1.0 and goal_pub.get_subscription_count() > 0:
+            goal_pub.publish(msg)
+            sent = time.monotonic()
         if any(n > 0 for n in got):
             latency = time.monotonic() - t0
             break
@@ -209,11 +228,17 @@ def table(results) -> str:
         lines += ['', '| whole stack on warehouse (stack defaults) | value |', '|---|---|',
                   f"| resident memory, one process | {fp['one process']:.0f} MB |",
                   f"| resident memory, one process per node (sum) | "
-                  f"{fp['one process per node']:.0f} MB |",
-                  f"| startup to first plan, a process per node (wall) | "
-                  f"{results['startup_to_first_plan_s']:.2f} s |"]
+                  f"{fp['one process per node']:.0f} MB |"]
+        user = results.get('startup_user_goal_s')
+        for kind, value in (user or {}).items():
+            lines.append(f"| first plan for a goal sent at launch, {kind} (wall) | "
+                         f"{value:.2f} s |")
+        what = ("first plan of the stack's drive (its goal waits for every node)" if user
+                else 'startup to first plan')
+        lines.append(f"| {what}, a process per node (wall) | "
+                     f"{results['startup_to_first_plan_s']:.2f} s |")
         if 'startup_one_process_s' in results:
-            lines.append(f"| startup to first plan, one process (wall) | "
+            lines.append(f"| {what}, one process (wall) | "
                          f"{results['startup_one_process_s']:.2f} s |")
     return '\n'.join(lines)
 
@@ -347,10 +372,22 @@ def main():
         wgrid = OccupancyGrid.from_yaml(str(wh))
         s, g = sample_start_goal(wgrid, 1, seed=args.seed, min_distance=5, max_distance=15)[0]
         # Median of three: one start-up is at the mercy of DDS discovery on a busy machine.
-        results['startup_to_first_plan_s'] = float(np.median(
-            [startup_to_first_plan(wh, s, g) for _ in range(3)]))
-        results['startup_one_process_s'] = float(np.median(
-            [startup_to_first_plan(wh, s, g, processes=False) for _ in range(3)]))
+        # Interleaved, so that each kind sees the same machine.
+        runs = {}
+        for _ in range(3):
+            for user_goal in (True, False):
+                for processes in (True, False):
+                    runs.setdefault((user_goal, processes), []).append(
+                        startup_to_first_plan(wh, s, g, processes, user_goal))
+        results['startup_runs_s'] = {f"{'user goal' if u else 'stack drive'}, "
+                                     f"{'a process per node' if p else 'one process'}": v
+                                     for (u, p), v in runs.items()}
+        results['startup_user_goal_s'] = {
+            'a process per node': float(np.median(runs[True, True])),
+            'one process': float(np.median(runs[True, False]))}
+        # The figures of before 2026-12-25 15:00: the stack's own drive.
+        results['startup_to_first_plan_s'] = float(np.median(runs[False, True]))
+        results['startup_one_process_s'] = float(np.median(runs[False, False]))
 
     print(table(results))
     out.parent.mkdir(parents=True, exist_ok=True)
