@@ -279,6 +279,53 @@ def test_monitor_sends_no_goal_before_the_controller_publishes_cmd_vel(executor)
             node.destroy_node()
 
 
+def test_the_goal_waits_for_both_ends_of_each_link_of_the_stack(executor):
+    from geometry_msgs.msg import Twist
+    from rclpy.node import Node
+
+    from mdp_planner.bringup.monitor import StackMonitor
+    from nav_msgs.msg import Odometry
+    from sensor_msgs.msg import LaserScan
+    # Only links between nodes the stack runs count: here controller and sim.
+    monitor = StackMonitor(RunRecord(map='', start=[0, 0, 0], goal=[1, 0, 0]),
+                           stack_nodes=['controller_node', 'sim_node', 'map_node'],
+                           namespace='/links_probe')
+    assert {link[0] for link in monitor.goal_links} == {'cmd_vel', 'odom', 'scan'}
+    controller = Node('controller_node', namespace='/links_probe')
+    controller.create_publisher(Twist, 'cmd_vel', 10)
+    controller.create_subscription(Odometry, 'odom', lambda _: None, 10)
+    nodes = [monitor, controller]
+    for node in nodes:
+        executor.add_node(node)
+    try:
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        assert set(monitor.missing_links()) == {
+            'cmd_vel: controller_node -> sim_node', 'odom: sim_node -> controller_node',
+            'scan: sim_node -> controller_node'}
+        assert not monitor.links_ready()
+        sim = Node('sim_node', namespace='/links_probe')
+        sim.create_subscription(Twist, 'cmd_vel', lambda _: None, 10)
+        sim.create_publisher(Odometry, 'odom', 10)
+        deadline = time.monotonic() + 10.0
+        while len(monitor.missing_links()) > 1 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        assert monitor.missing_links() == ['scan: sim_node -> controller_node']
+        controller.create_subscription(LaserScan, 'scan', lambda _: None, 10)
+        sim.create_publisher(LaserScan, 'scan', 10)
+        nodes.append(sim)
+        executor.add_node(sim)
+        deadline = time.monotonic() + 10.0
+        while not monitor.links_ready() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        assert monitor.links_ready() and monitor.missing_links() == []
+    finally:
+        for node in nodes:
+            executor.remove_node(node)
+            node.destroy_node()
+
+
 def test_the_record_says_where_and_when_each_contact_was(ros):
     from std_msgs.msg import UInt32
 

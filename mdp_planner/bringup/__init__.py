@@ -333,6 +333,7 @@ def run(args):
     if not args.serve:
         monitor = StackMonitor(record, blockers=args.blocker, demo_blocker=args.demo_blocker,
                                recorder=TAP_NAME if args.bag else '',
+                               stack_nodes=args.nodes,
                                parameter_overrides=[Parameter('use_sim_time', value=True)])
         nodes.append(monitor)
     tap = start_tap(args, record)

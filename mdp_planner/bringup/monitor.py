@@ -64,17 +64,31 @@ def logger_name(namespace: str, node_name: str) -> str:
     return '.'.join([part for part in namespace.split('/') if part] + [node_name])
 
 
+#: (topic, publisher, subscriber): the links the first goal's way through the stack takes.
+#: The goal goes out once the monitor sees both ends of each link between nodes the stack
+#: runs (:meth:`StackMonitor.links_ready`).
+GOAL_LINKS = (('plan', 'planner_node', 'decision_node'),
+              ('route', 'decision_node', 'controller_node'),
+              ('cmd_vel', 'controller_node', 'sim_node'),
+              ('odom', 'sim_node', 'controller_node'),
+              ('scan', 'sim_node', 'controller_node'),
+              ('odom', 'sim_node', 'decision_node'),
+              ('scan', 'sim_node', 'decision_node'))
+
+
 class StackMonitor(Node):
     """Drive one goal through the stack and keep the record."""
 
     def __init__(self, record: RunRecord, blockers=(), demo_blocker=False, recorder='',
-                 planner_name='planner_node', controller_name='controller_node', **kwargs):
+                 planner_name='planner_node', controller_name='controller_node',
+                 stack_nodes=(), **kwargs):
         """Record into ``record``; send the goal once ``planner_name`` (and ``recorder``) hear it.
 
         ``recorder`` names a node that must subscribe ``goal_pose`` before the goal goes out
         (the stack's tap, :data:`~mdp_planner.tools.topics.TAP_NAME`, so that a bag holds
         the goal). ``controller_name`` must publish ``cmd_vel`` first (see
-        :meth:`controller_ready`).
+        :meth:`controller_ready`), and the :data:`GOAL_LINKS` between ``stack_nodes`` (the
+        names of the nodes the stack runs) must be there (:meth:`links_ready`).
         """
         super().__init__('stack_monitor', **kwargs)
         self.params = ParameterSet(self, [
@@ -96,6 +110,8 @@ class StackMonitor(Node):
         # Named, not counted: other nodes (navigator_node) subscribe goal_pose too.
         self.goal_listeners = {planner_name} | ({recorder} if recorder else set())
         self.controller_name = controller_name
+        nodes = set(stack_nodes)
+        self.goal_links = [link for link in GOAL_LINKS if {link[1], link[2]} <= nodes]
         # The recorder must also have odom before the robot moves: with a process per node
         # it found the sim's topics seconds after the planner's, and bags lost the start.
         self.recorder = recorder
@@ -242,7 +258,8 @@ class StackMonitor(Node):
         if not self.goal_sent:
             ready = (self.have_map and self.pose is not None and self.record.roadmap is not None
                      and not self.missing_goal_listeners())
-            if ready and self.planner_ready() and self.controller_ready():
+            if (ready and self.planner_ready() and self.controller_ready()
+                    and self.links_ready()):
                 self.send_goal()
             return
         self._check_rejection()
@@ -280,6 +297,32 @@ class StackMonitor(Node):
             return True
         return self._gave_up('controller', f'no {self.controller_name} publishes cmd_vel '
                              f'after {PROBE_WAIT:.0f} s')
+
+    def missing_links(self) -> list:
+        """``topic: publisher -> subscriber`` of the goal links not both in the graph yet."""
+        ns = self.get_namespace().rstrip('/')
+        missing = []
+        for topic, publisher, subscriber in self.goal_links:
+            name = f'{ns}/{topic}'
+            if (publisher not in {i.node_name for i in self.get_publishers_info_by_topic(name)}
+                    or subscriber not in {i.node_name for i in
+                                          self.get_subscriptions_info_by_topic(name)}):
+                missing.append(f'{topic}: {publisher} -> {subscriber}')
+        return missing
+
+    def links_ready(self) -> bool:
+        """True once this node sees both ends of every goal link (or PROBE_WAIT passed).
+
+        With a process per node, a node can be up and another not match it for a second or
+        more (DDS discovery); a goal sent then waits in a node that has not matched the next
+        one, and drive time counts it. What this node sees is a proxy for what the nodes
+        see of each other: the same discovery traffic reaches all of them.
+        """
+        missing = self.missing_links()
+        if not missing:
+            return True
+        return self._gave_up('links', f'not in the graph after {PROBE_WAIT:.0f} s: '
+                             + ', '.join(missing))
 
     def _gave_up(self, what: str, why: str) -> bool:
         """True once PROBE_WAIT [s wall] passed since the goal first waited for ``what``.
