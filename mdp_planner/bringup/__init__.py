@@ -343,12 +343,20 @@ def run(args):
     last_print = 0.0
     failure = ''
     try:
+        # While the nodes are built, the threads of those already up (the sim stepping, the
+        # planner taking the map) wait on the building thread for the interpreter: at the
+        # default 5 ms switch interval a goal sent at launch got its plan 1.5 s after it
+        # (median of 6), at 1 ms 1.2 s.
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch, 0.001))
         try:
             for node in ([] if args.processes else make_nodes(args.nodes, overrides)):
                 executors.add(node)
         except (MapLoadError, ParameterError) as exc:
             failure = f'a node could not start: {exc}'
             record.events.append(failure)
+        finally:
+            sys.setswitchinterval(switch)
         while (not failure and time.monotonic() - wall0 < args.timeout
                and not (monitor and monitor.done.is_set())):
             if monitor:
