@@ -56,6 +56,7 @@ MAP_NAMES = ('tb3_sandbox', 'depot', 'warehouse', 'office')
 MAX_SPEED = 0.22
 STOPPED_SPEED = 0.02  # monitor: at rest below this
 ARRIVE_TOLERANCE = 0.3  # monitor's goal_tolerance
+STACK_TIMEOUT = 90.0  # [s wall] benchmarks/stack.py gives each drive
 
 
 def load_maps(names, seed=0):
@@ -240,12 +241,16 @@ def main():
         params['goal_tolerance'] = args.goal_tolerance
     scen = scenarios(args.maps.split(','), args.pairs, args.seed, args.walkers)
     results = {c: [] for c in args.controllers.split(',')}
+    # The stack benchmark's 90 s of wall time per drive, in sim time at sim_node's cap: a
+    # flat 90 sim s failed plans longer than ~20 m that the stack drives.
+    timeout = STACK_TIMEOUT * package_paths.shipped_parameters('sim_node')[
+        'max_real_time_factor']
     t0 = time.monotonic()
     for name, grid, i, start, goal, plan, people in scen:
         line = [f'{name:12s} {i:2d} plan {path_length(plan):5.2f} m']
         for c in results:
             ctl = node_controller(c, model, params)
-            res = drive(grid, start, plan, ctl, engine=args.engine,
+            res = drive(grid, start, plan, ctl, timeout=timeout, engine=args.engine,
                         scan_delay=args.scan_delay, cmd_delay=args.cmd_delay,
                         drift=args.drift, walkers=people)
             res.update(map=name, pair=i, start=start.tolist(), goal=goal.tolist(),
