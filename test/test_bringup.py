@@ -279,6 +279,43 @@ def test_monitor_sends_no_goal_before_the_controller_publishes_cmd_vel(executor)
             node.destroy_node()
 
 
+def test_the_goal_waits_for_the_stack_controller_to_say_it_is_ready(executor):
+    from geometry_msgs.msg import Twist
+    from rclpy.node import Node
+    from std_srvs.srv import Trigger
+
+    from mdp_planner.bringup.monitor import StackMonitor
+    monitor = StackMonitor(RunRecord(map='', start=[0, 0, 0], goal=[1, 0, 0]),
+                           stack_nodes=['controller_node'], namespace='/ask_probe')
+    controller = Node('controller_node', namespace='/ask_probe')
+    controller.create_publisher(Twist, 'cmd_vel', 10)
+    ready = []
+
+    def is_ready(request, response):
+        response.success = bool(ready)
+        response.message = 'ready' if ready else 'waiting for: /ask_probe/odom'
+        return response
+    controller.create_service(Trigger, '~/is_ready', is_ready)
+    nodes = [monitor, controller]
+    for node in nodes:
+        executor.add_node(node)
+    try:
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            assert not monitor.controller_ready()    # publishes cmd_vel, not ready yet
+            executor.spin_once(timeout_sec=0.05)
+        assert monitor._controller_said == 'waiting for: /ask_probe/odom'
+        ready.append(True)
+        deadline = time.monotonic() + 10.0
+        while not monitor.controller_ready() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        assert monitor.controller_ready()
+    finally:
+        for node in nodes:
+            executor.remove_node(node)
+            node.destroy_node()
+
+
 def test_the_goal_waits_for_both_ends_of_each_link_of_the_stack(executor):
     from geometry_msgs.msg import Twist
     from rclpy.node import Node

@@ -211,6 +211,28 @@ def test_plan_is_followed_until_a_route_arrives(ros, executor):
     assert np.allclose(ctrl.local.tracker.goal, [0.0, -2.0]), 'a route wins over later plans'
 
 
+def test_is_ready_once_its_inputs_and_cmd_vel_have_matched(ros, executor):
+    from std_srvs.srv import Trigger
+    ctrl = make_controller(executor, sim_time=False, controller_type='pure_pursuit')
+    asker = ctrl.create_client(Trigger, 'controller_node/is_ready')
+
+    def ask():
+        assert spin_until(executor, asker.service_is_ready)
+        future = asker.call_async(Trigger.Request())
+        assert spin_until(executor, future.done)
+        return future.result()
+    alone = ask()
+    assert not alone.success
+    for what in ('route or plan', '/odom', '/scan', '/cmd_vel'):
+        assert what in alone.message
+    assert ctrl.unmatched() == ['route or plan', '/odom', '/scan', '/cmd_vel']
+    probe = Probe(executor)     # plan, route, odom, scan publishers and a cmd_vel subscriber
+    assert spin_until(executor, lambda: not ctrl.unmatched())
+    assert probe.route_pub.get_subscription_count() == 1   # the match, seen from the probe
+    answer = ask()
+    assert answer.success and answer.message == 'ready'
+
+
 def test_a_controller_matched_late_gets_the_route_in_force(ros, executor):
     # CI: under load the controller matched decision_node's route publisher after the
     # last route went out, and drove the plan into the blocker. The route is latched.

@@ -30,6 +30,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from std_msgs.msg import UInt32
+from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from mdp_planner.core.polyline import nearest_segment, path_length, point_along
@@ -112,6 +113,12 @@ class StackMonitor(Node):
         self.controller_name = controller_name
         nodes = set(stack_nodes)
         self.goal_links = [link for link in GOAL_LINKS if {link[1], link[2]} <= nodes]
+        # The stack's own controller says when its topics have matched (~/is_ready).
+        self.ready_client = (self.create_client(Trigger, f'{controller_name}/is_ready')
+                             if controller_name in nodes else None)
+        self._ready_call = None     # the is_ready call in flight
+        self._controller_said = 'no answer yet'
+        self._controller_ok = False
         # The recorder must also have odom before the robot moves: with a process per node
         # it found the sim's topics seconds after the planner's, and bags lost the start.
         self.recorder = recorder
@@ -284,19 +291,37 @@ class StackMonitor(Node):
         return self._probe.done()
 
     def controller_ready(self) -> bool:
-        """True once ``controller_name`` publishes ``cmd_vel`` (or PROBE_WAIT passed).
+        """True once ``controller_name`` publishes ``cmd_vel`` and says it is ready.
 
         controller_node creates its publisher after loading its controller: the TD3 model
         (with torch) takes seconds while the other node processes start too, and the sim
         runs meanwhile. A goal sent before then had the robot stand still for 5-15 s of sim
         time, counted as drive time (benchmarks/td3_replay.py: no such gap without ROS).
+        The stack's own controller must then also answer ``~/is_ready``: its route, plan,
+        odom, scan and cmd_vel matched. Seen from here, both ends of ``route`` were in the
+        graph 0.9 s before the controller had matched it. After PROBE_WAIT the goal goes
+        anyway, with a warning.
         """
         topic = self.get_namespace().rstrip('/') + '/cmd_vel'
         if self.controller_name in {info.node_name for info in
                                     self.get_publishers_info_by_topic(topic)}:
-            return True
-        return self._gave_up('controller', f'no {self.controller_name} publishes cmd_vel '
-                             f'after {PROBE_WAIT:.0f} s')
+            if self.ready_client is None or self._controller_answered_ready():
+                return True
+        return self._gave_up('controller', f'{self.controller_name} not ready after '
+                             f'{PROBE_WAIT:.0f} s ({self._controller_said})')
+
+    def _controller_answered_ready(self) -> bool:
+        """Ask ``~/is_ready`` (one call in flight); True once it answered success."""
+        call = self._ready_call
+        if call is not None and call.done():
+            self._ready_call = None
+            result = call.result()
+            self._controller_ok = bool(result and result.success)
+            self._controller_said = result.message if result else 'no answer'
+        if not self._controller_ok and self._ready_call is None \
+                and self.ready_client.service_is_ready():
+            self._ready_call = self.ready_client.call_async(Trigger.Request())
+        return self._controller_ok
 
     def missing_links(self) -> list:
         """``topic: publisher -> subscriber`` of the goal links not both in the graph yet."""

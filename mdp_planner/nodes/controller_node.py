@@ -24,6 +24,7 @@ from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry, Path
 from rclpy.clock import Clock, ClockType
 from sensor_msgs.msg import LaserScan
+from std_srvs.srv import Trigger
 
 from mdp_planner import package_paths
 from mdp_planner.core.local_control import (TRAVEL_CONE, ControlSettings, LocalController,
@@ -125,16 +126,42 @@ class ControllerNode(ManagedNode):
         self._inputs = Gate(self, is_open=False)
         self.localization = MapPose(self, self.params, self.drops.drop, gate=self._inputs)
         self.cmd_pub = self.create_lifecycle_publisher(Twist, 'cmd_vel', RELIABLE)
-        self.create_subscription(Path, 'route', self.route_callback, LATCHED)
-        self.create_subscription(Path, 'plan', self.plan_callback, LATCHED)
+        self._path_subs = (self.create_subscription(Path, 'route', self.route_callback, LATCHED),
+                           self.create_subscription(Path, 'plan', self.plan_callback, LATCHED))
         self._readings = (
             self._inputs.subscribe(Odometry, 'odom', self.odom_callback, ODOM_QUEUE),
             self._inputs.subscribe(LaserScan, 'scan', self.scan_callback, SENSOR))
+        self.create_service(Trigger, '~/is_ready', self.is_ready_callback)
         self._timer = self._make_timer()
         # On sim time the control timer stops with the simulator's clock; this one does not.
         self._watchdog = self.create_timer(WATCHDOG_PERIOD, self.watchdog_callback,
                                            clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._watchdog.cancel()
+
+    def unmatched(self) -> list:
+        """What has no peer matched yet: a goal sent now would wait on it.
+
+        A path source (``route`` or ``plan``), ``odom`` and ``scan`` need a publisher,
+        ``cmd_vel`` a subscriber. These are this node's own DDS matches: another node's view
+        of the ROS graph can show both ends of a topic a second before they match.
+        """
+        missing = []
+        if not any(sub.get_publisher_count() for sub in self._path_subs):
+            missing.append('route or plan')
+        missing += [sub.topic_name for sub in self._readings if not sub.get_publisher_count()]
+        if not self.cmd_pub.get_subscription_count():
+            missing.append(self.cmd_pub.topic_name)
+        return missing
+
+    def is_ready_callback(self, request, response):
+        """``~/is_ready``: success once active and every input and output has matched."""
+        missing = self.unmatched()
+        if not self.is_active:
+            missing.insert(0, 'not active')
+        response.success = not missing
+        response.message = ('ready' if response.success
+                            else 'waiting for: ' + ', '.join(missing))
+        return response
 
     @property
     def active(self) -> str:
