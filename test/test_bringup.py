@@ -6,6 +6,7 @@ other node would.
 """
 
 import ast
+import contextlib
 import math
 import os
 import signal
@@ -16,7 +17,7 @@ import time
 import numpy as np
 import pytest
 import yaml
-from conftest import DEFAULT_MAP, MAPS, PARAMS, ROOT, process_state
+from conftest import DEFAULT_MAP, MAPS, PARAMS, ROOT, process_state, spin_until
 from nav_msgs.msg import OccupancyGrid as OccupancyGridMsg
 from rcl_interfaces.srv import GetParameters
 from rclpy.parameter import parameter_value_to_python
@@ -243,6 +244,25 @@ def test_node_processes_die_with_a_killed_stack():
         pytest.fail('the child outlived the killed stack')
 
 
+@contextlib.contextmanager
+def spinning(executor, nodes):
+    """Spin ``nodes`` (a list: one added later joins via :func:`join`), then destroy them."""
+    for node in nodes:
+        executor.add_node(node)
+    try:
+        yield nodes
+    finally:
+        for node in nodes:
+            executor.remove_node(node)
+            node.destroy_node()
+
+
+def join(executor, nodes, node):
+    """Spin ``node`` too, destroyed with ``nodes`` (a :func:`spinning` list)."""
+    nodes.append(node)
+    executor.add_node(node)
+
+
 def test_monitor_sends_no_goal_before_the_controller_publishes_cmd_vel(executor):
     """controller_node loads TD3 (torch) for seconds; the goal waited for nothing before.
 
@@ -257,26 +277,13 @@ def test_monitor_sends_no_goal_before_the_controller_publishes_cmd_vel(executor)
                            namespace='/ready_probe')
     other = Node('navigator_node', namespace='/ready_probe')  # a cmd_vel user, not a publisher
     other.create_subscription(Twist, 'cmd_vel', lambda _: None, 10)
-    for node in (monitor, other):
-        executor.add_node(node)
-    try:
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
+    with spinning(executor, [monitor, other]) as nodes:
+        spin_until(executor, lambda: False, timeout=1.0)
         assert not monitor.controller_ready()
         controller = Node('controller_node', namespace='/ready_probe')
         controller.create_publisher(Twist, 'cmd_vel', 10)
-        executor.add_node(controller)
-        deadline = time.monotonic() + 10.0
-        while not monitor.controller_ready() and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
-        assert monitor.controller_ready()
-        executor.remove_node(controller)
-        controller.destroy_node()
-    finally:
-        for node in (monitor, other):
-            executor.remove_node(node)
-            node.destroy_node()
+        join(executor, nodes, controller)
+        assert spin_until(executor, monitor.controller_ready)
 
 
 def test_the_goal_waits_for_the_stack_controller_to_say_it_is_ready(executor):
@@ -296,24 +303,12 @@ def test_the_goal_waits_for_the_stack_controller_to_say_it_is_ready(executor):
         response.message = 'ready' if ready else 'waiting for: /ask_probe/odom'
         return response
     controller.create_service(Trigger, '~/is_ready', is_ready)
-    nodes = [monitor, controller]
-    for node in nodes:
-        executor.add_node(node)
-    try:
-        deadline = time.monotonic() + 2.0
-        while time.monotonic() < deadline:
-            assert not monitor.controller_ready()    # publishes cmd_vel, not ready yet
-            executor.spin_once(timeout_sec=0.05)
+    with spinning(executor, [monitor, controller]):
+        # Publishes cmd_vel, but is not ready yet: never true in 2 s.
+        assert not spin_until(executor, monitor.controller_ready, timeout=2.0)
         assert monitor._controller_said == 'waiting for: /ask_probe/odom'
         ready.append(True)
-        deadline = time.monotonic() + 10.0
-        while not monitor.controller_ready() and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
-        assert monitor.controller_ready()
-    finally:
-        for node in nodes:
-            executor.remove_node(node)
-            node.destroy_node()
+        assert spin_until(executor, monitor.controller_ready)
 
 
 def test_the_goal_waits_for_both_ends_of_each_link_of_the_stack(executor):
@@ -331,13 +326,8 @@ def test_the_goal_waits_for_both_ends_of_each_link_of_the_stack(executor):
     controller = Node('controller_node', namespace='/links_probe')
     controller.create_publisher(Twist, 'cmd_vel', 10)
     controller.create_subscription(Odometry, 'odom', lambda _: None, 10)
-    nodes = [monitor, controller]
-    for node in nodes:
-        executor.add_node(node)
-    try:
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
+    with spinning(executor, [monitor, controller]) as nodes:
+        spin_until(executor, lambda: False, timeout=1.0)
         assert set(monitor.missing_links()) == {
             'cmd_vel: controller_node -> sim_node', 'odom: sim_node -> controller_node',
             'scan: sim_node -> controller_node'}
@@ -345,22 +335,12 @@ def test_the_goal_waits_for_both_ends_of_each_link_of_the_stack(executor):
         sim = Node('sim_node', namespace='/links_probe')
         sim.create_subscription(Twist, 'cmd_vel', lambda _: None, 10)
         sim.create_publisher(Odometry, 'odom', 10)
-        deadline = time.monotonic() + 10.0
-        while len(monitor.missing_links()) > 1 and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
+        spin_until(executor, lambda: len(monitor.missing_links()) <= 1)
         assert monitor.missing_links() == ['scan: sim_node -> controller_node']
         controller.create_subscription(LaserScan, 'scan', lambda _: None, 10)
         sim.create_publisher(LaserScan, 'scan', 10)
-        nodes.append(sim)
-        executor.add_node(sim)
-        deadline = time.monotonic() + 10.0
-        while not monitor.links_ready() and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
-        assert monitor.links_ready() and monitor.missing_links() == []
-    finally:
-        for node in nodes:
-            executor.remove_node(node)
-            node.destroy_node()
+        join(executor, nodes, sim)
+        assert spin_until(executor, monitor.links_ready) and monitor.missing_links() == []
 
 
 def test_the_record_says_where_and_when_each_contact_was(ros):

@@ -302,9 +302,7 @@ class StackMonitor(Node):
         graph 0.9 s before the controller had matched it. After PROBE_WAIT the goal goes
         anyway, with a warning.
         """
-        topic = self.get_namespace().rstrip('/') + '/cmd_vel'
-        if self.controller_name in {info.node_name for info in
-                                    self.get_publishers_info_by_topic(topic)}:
+        if self.controller_name in self._nodes_on('cmd_vel', publishers=True):
             if self.ready_client is None or self._controller_answered_ready():
                 return True
         return self._gave_up('controller', f'{self.controller_name} not ready after '
@@ -325,13 +323,10 @@ class StackMonitor(Node):
 
     def missing_links(self) -> list:
         """``topic: publisher -> subscriber`` of the goal links not both in the graph yet."""
-        ns = self.get_namespace().rstrip('/')
         missing = []
         for topic, publisher, subscriber in self.goal_links:
-            name = f'{ns}/{topic}'
-            if (publisher not in {i.node_name for i in self.get_publishers_info_by_topic(name)}
-                    or subscriber not in {i.node_name for i in
-                                          self.get_subscriptions_info_by_topic(name)}):
+            if (publisher not in self._nodes_on(topic, publishers=True)
+                    or subscriber not in self._nodes_on(topic)):
                 missing.append(f'{topic}: {publisher} -> {subscriber}')
         return missing
 
@@ -392,24 +387,30 @@ class StackMonitor(Node):
             request.start.pose.position.x, request.start.pose.position.y = self.pose[:2]
         return self.plan_client.call_async(request)
 
+    def _nodes_on(self, topic: str, publishers: bool = False) -> set:
+        """Names of the nodes subscribed to (or publishing) ``topic``.
+
+        A relative ``topic`` is in this node's namespace; an absolute one is taken as is.
+        """
+        name = (topic if topic.startswith('/')
+                else self.get_namespace().rstrip('/') + '/' + topic)
+        infos = (self.get_publishers_info_by_topic(name) if publishers
+                 else self.get_subscriptions_info_by_topic(name))
+        return {info.node_name for info in infos}
+
     def missing_goal_listeners(self) -> set:
         """Names of the nodes that must hear the goal but do not listen yet.
 
         planner_node (and the recorder) on ``goal_pose``; sim_node on ``blockers`` when
         blockers are to be placed.
         """
-        heard = {info.node_name for info in
-                 self.get_subscriptions_info_by_topic(self.goal_pub.topic_name)}
-        missing = self.goal_listeners - heard
-        if (self.blockers or self.demo_blocker) and 'sim_node' not in {
-                info.node_name for info in
-                self.get_subscriptions_info_by_topic(self.blocker_pub.topic_name)}:
+        missing = self.goal_listeners - self._nodes_on(self.goal_pub.topic_name)
+        if (self.blockers or self.demo_blocker) and 'sim_node' not in self._nodes_on(
+                self.blocker_pub.topic_name):
             # blockers is volatile: published before sim_node matched it, a blocker was lost
             # and the robot drove through where it should have been (seen in a test drive).
             missing.add('sim_node')
-        if self.recorder and self.recorder not in {
-                info.node_name for info in self.get_subscriptions_info_by_topic(
-                    self.get_namespace().rstrip('/') + '/odom')}:
+        if self.recorder and self.recorder not in self._nodes_on('odom'):
             missing.add(self.recorder)
         return missing
 

@@ -600,14 +600,11 @@ class PlannerNode(ManagedNode):
         """
         if self.planner.grid is None:
             return min(request.deadline, request.received + self.params['map_wait'])
-        until = -math.inf
+        until = self._latched_until(request.received, request.source)
         if (request.start is None and self.robot_pose() is None
                 and self._initial is None):
-            until = self._started + START_GRACE
-        wait = self._latched_wait(request.received, request.source)
-        if wait > 0.0:
-            until = max(until, time.monotonic() + wait)
-        return min(request.deadline, until) if until > -math.inf else until
+            until = max(until, self._started + START_GRACE)
+        return min(request.deadline, until)
 
     def _held_due(self) -> float:
         """[s] Until the first held request must be answered (inf when none is held)."""
@@ -752,7 +749,7 @@ class PlannerNode(ManagedNode):
             log.info('goal received before the robot pose: waiting for it')
             self._wait(wait)
             return
-        wait = self._latched_wait(goal.received)
+        wait = self._latched_until(goal.received) - time.monotonic()
         if wait > 0.0:
             self._wait(wait)
             return
@@ -769,7 +766,7 @@ class PlannerNode(ManagedNode):
                      f'{elapsed * 1e3:.1f} ms')
 
     def _awaited_inputs(self):
-        """(name, topic, wait [s]) of the latched inputs a plan should not go without.
+        """(name, wait [s]) of the latched inputs a plan should not go without.
 
         The keepout mask, and the roadmap where ``graph`` is roadmap, while a publisher of
         it is there but nothing has come from it: in a stack of processes the planner can
@@ -781,18 +778,19 @@ class PlannerNode(ManagedNode):
                 and self.count_publishers(self._roadmap_topic) > 0):
             yield 'roadmap', ROADMAP_WAIT
 
-    def _latched_wait(self, received: float, what: str = 'goal') -> float:
-        """[s] How much longer a goal (or request) received at ``received`` [s wall] waits.
+    def _latched_until(self, received: float, what: str = 'goal') -> float:
+        """[s wall] Until when a goal (or request) received at ``received`` waits for inputs.
 
-        Each input is waited for once: a publisher that never sends costs one wait.
+        -inf when it waits for none. Each input is waited for once: a publisher that never
+        sends costs one wait.
         """
-        wait = -math.inf
+        until = -math.inf
         for name, limit in self._awaited_inputs():
             if name not in self._latched_deadlines:
                 self._latched_deadlines[name] = received + limit
                 self.get_logger().info(f'{what} received before the {name}: waiting for it')
-            wait = max(wait, self._latched_deadlines[name] - time.monotonic())
-        return wait
+            until = max(until, self._latched_deadlines[name])
+        return until
 
     def _wait(self, seconds: float):
         """Hold the current goal; replan when something arrives or ``seconds`` [s] pass."""
